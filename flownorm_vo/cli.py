@@ -1,0 +1,101 @@
+"""Command line: ``flownorm-vo <command>``.
+
+This module imports only the standard library so ``--help`` is instant; each command
+imports what it needs when it runs (``flownorm_vo.commands``). Known failures (bad
+input, bad configuration) become one line on stderr and exit code 2; ``--debug``
+shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="YAML config overriding the defaults")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        metavar="KEY=VALUE",
+        action="append",
+        default=[],
+        help="dotted override applied last, e.g. --set dataset.skip=4 (repeatable)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every command (standard library only)."""
+    parser = argparse.ArgumentParser(
+        prog="flownorm-vo",
+        description="Monocular direct visual odometry with FlowNorm.",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("demo", help="render the built-in demo sequence and run on it end to end")
+    p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
+    p.add_argument("--frames", type=int, default=None, help="number of frames to render")
+    p.add_argument("--seed", type=int, default=0, help="scene and trajectory seed")
+    p.add_argument("--preset", default="handheld_room", help="renderer preset")
+    _add_config_args(p)
+
+    p = sub.add_parser("synth", help="render a synthetic sequence in the TUM-MonoVO layout")
+    p.add_argument("--preset", default="handheld_room", help="preset name or YAML path")
+    p.add_argument("--frames", type=int, default=None, help="number of frames (preset default)")
+    p.add_argument("--seed", type=int, default=None, help="seed (preset default)")
+    p.add_argument("--out", required=True, help="output folder")
+
+    p = sub.add_parser("info", help="validate a dataset folder and print what it holds")
+    p.add_argument("path", help="dataset folder (TUM-MonoVO, ICL-NUIM or image folder)")
+
+    p = sub.add_parser("eval", help="score a trajectory against ground truth")
+    p.add_argument("trajectory", help="estimated trajectory (TUM format) or a run folder")
+    p.add_argument("--gt", required=True, help="ground-truth trajectory (TUM format)")
+    p.add_argument("--json", dest="json_out", metavar="FILE", help="also write the metrics as JSON")
+    _add_config_args(p)
+
+    p = sub.add_parser("config", help="print the resolved configuration or its reference")
+    p.add_argument("--reference", action="store_true", help="print the key reference (Markdown)")
+    _add_config_args(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    from flownorm_vo import commands  # heavy imports start here, after --help
+    from flownorm_vo.errors import FlownormError
+
+    handler = getattr(commands, "cmd_" + args.command.replace("-", "_"))
+    try:
+        return int(handler(args) or 0)
+    except FlownormError as exc:
+        if args.debug:
+            raise
+        print(f"flownorm-vo: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("flownorm-vo: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # an unexpected bug: still one line unless --debug
+        if args.debug:
+            raise
+        print(
+            f"flownorm-vo: internal error: {type(exc).__name__}: {exc} (rerun with --debug)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,144 @@
+"""Implementations of the CLI commands (imported only once a command runs)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from flownorm_vo.config import Config, config_reference, dump_config, load_config, to_dict
+from flownorm_vo.errors import InputError
+
+
+def _load(args: argparse.Namespace) -> Config:
+    return load_config(getattr(args, "config", None), getattr(args, "overrides", []))
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    """Print the resolved configuration (YAML) or the generated key reference."""
+    import yaml
+
+    if args.reference:
+        print(format_config_reference())
+        return 0
+    print(yaml.safe_dump(to_dict(_load(args)), sort_keys=False, allow_unicode=True), end="")
+    return 0
+
+
+def format_config_reference() -> str:
+    """Markdown table of every configuration key (written to docs/configuration.md)."""
+    lines = [
+        "# Configuration reference",
+        "",
+        "Generated from the config dataclasses by `flownorm-vo config --reference`;",
+        "do not edit by hand. Override any key with `--set key=value`.",
+        "",
+        "| key | type | default | meaning |",
+        "|---|---|---|---|",
+    ]
+    for key, tp, default, help_text in config_reference(Config):
+        lines.append(f"| `{key}` | {tp} | `{default}` | {help_text.replace('|', '/')} |")
+    return "\n".join(lines) + "\n"
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    """Render a synthetic sequence with ground truth in the TUM-MonoVO layout."""
+    from flownorm_vo.synth import load_preset, render_sequence
+
+    cfg = load_preset(args.preset)
+    info = render_sequence(cfg, args.out, frames=args.frames, seed=args.seed)
+    print(f"rendered {info.frames} frames to {args.out}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    """Validate a dataset folder and print every problem found at once."""
+    from flownorm_vo.datasets import inspect_dataset
+
+    report = inspect_dataset(args.path)
+    print(report.format())
+    return 0 if report.ok else 2
+
+
+def _read_estimate(path: str) -> Any:
+    from flownorm_vo.trajectory import read_tum
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "trajectory.txt"
+    if not p.is_file():
+        raise InputError(p, "trajectory file not found")
+    return read_tum(p)
+
+
+def evaluate_files(est_path: str, gt_path: str, cfg: Config) -> dict[str, Any]:
+    """ATE, RPE and the TUM-MonoVO alignment error of one estimate against ground truth."""
+    import numpy as np
+
+    from flownorm_vo.evaluation.metrics import (
+        alignment_error,
+        ate,
+        make_segment_gt,
+        rpe,
+        trajectory_length,
+    )
+    from flownorm_vo.trajectory import read_tum
+
+    est = _read_estimate(est_path)
+    gt = read_tum(gt_path)
+    valid = gt.valid_mask()
+    if not valid.any():
+        raise InputError(gt_path, "ground truth has no valid (non-NaN) rows")
+    gt_valid = gt.subset(np.flatnonzero(valid))
+    ev = cfg.evaluation
+    out: dict[str, Any] = {"estimate": str(est_path), "ground_truth": str(gt_path)}
+    out["frames_estimated"] = len(est)
+    res = ate(est, gt_valid, align=ev.align, max_diff=ev.max_time_diff)
+    length = trajectory_length(gt_valid)
+    out["ate_rmse"] = res.rmse
+    out["ate_matched"] = res.n
+    out["gt_length"] = length
+    out["ate_percent_of_length"] = 100.0 * res.rmse / length if length > 0 else math.nan
+    if len(est) > 1:
+        r = rpe(est, gt_valid, delta=1, max_diff=ev.max_time_diff)
+        out["rpe_trans_rmse"] = r.trans_rmse
+        out["rpe_rot_rmse_deg"] = r.rot_rmse_deg
+    sync = gt if not valid.all() else make_segment_gt(gt, fraction=ev.segment_fraction)
+    al = alignment_error(est, sync)
+    out["e_align"] = al.e_align
+    out["e_rmse"] = al.e_rmse
+    out["e_scale"] = al.e_s
+    out["e_rot_deg"] = al.e_r
+    out["e_trans"] = al.e_t
+    return out
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Print (and optionally save) the metrics of one trajectory."""
+    metrics = evaluate_files(args.trajectory, args.gt, _load(args))
+    width = max(len(k) for k in metrics)
+    for k, v in metrics.items():
+        text = f"{v:.6g}" if isinstance(v, float) else str(v)
+        print(f"{k:<{width}}  {text}")
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(metrics, indent=2, default=float))
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Render the demo sequence, read it back through the dataset reader and score it."""
+    from flownorm_vo.demo import run_demo
+
+    cfg = _load(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out / "config.yaml")
+    summary = run_demo(out, cfg, preset=args.preset, frames=args.frames, seed=args.seed)
+    for k, v in summary.items():
+        text = f"{v:.6g}" if isinstance(v, float) else str(v)
+        print(f"{k}: {text}")
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,377 @@
+"""Typed configuration: dataclass trees loaded from YAML with dotted CLI overrides.
+
+Defaults live in the dataclasses, a YAML file overrides them, ``--set key=value``
+overrides last (the DPVO/nerfstudio habit). Every value is validated against its
+declared type, range and choices; an error names the key, the file it came from and
+what is allowed. ``to_dict`` / ``dump_config`` write the resolved tree with
+``yaml.safe_dump`` so every run can store the exact configuration it used.
+
+A field declares its constraints with :func:`option`::
+
+    max_iterations: int = option(8, "LM iterations per level", low=1)
+    method: str = option("flownorm", "tracking method", choices=("dso", "flowinit", "flownorm"))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from flownorm_vo.errors import ConfigError
+
+T = TypeVar("T")
+
+_MISSING = dataclasses.MISSING
+
+
+def option(
+    default: Any = _MISSING,
+    help: str = "",
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    choices: Sequence[Any] | None = None,
+    default_factory: Any = _MISSING,
+) -> Any:
+    """A dataclass field with help text and validation metadata.
+
+    ``low``/``high`` are inclusive bounds (applied to every element of a tuple or list);
+    ``choices`` lists the allowed values.
+    """
+    meta = {"help": help, "low": low, "high": high, "choices": tuple(choices) if choices else None}
+    if default_factory is not _MISSING:
+        return field(default_factory=default_factory, metadata=meta)
+    if isinstance(default, (list, dict, set)):
+        value = default
+        return field(default_factory=lambda: type(value)(value), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------------------
+# the project's configuration tree
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class DatasetConfig:
+    """Which frames of a sequence are read, and how images are corrected."""
+
+    start: int = option(0, "first frame index to use", low=0)
+    end: int | None = option(None, "stop before this frame index (None: to the end)", low=1)
+    skip: int = option(1, "keep every k-th frame (the paper's frame-skip protocol)", low=1)
+    max_frames: int | None = option(None, "stop after this many frames", low=1)
+    photometric: str = option(
+        "auto",
+        "photometric correction: auto (use what the dataset has), full (G⁻¹ and vignette), "
+        "response (G⁻¹ only), none",
+        choices=("auto", "full", "response", "none"),
+    )
+    prefetch: int = option(4, "frames read and corrected ahead in a background thread", low=0)
+
+
+@dataclass
+class EvaluationConfig:
+    """How trajectories are scored against ground truth."""
+
+    align: str = option("sim3", "alignment before ATE", choices=("sim3", "se3", "none"))
+    max_time_diff: float = option(0.01, "timestamp association tolerance in seconds", low=0.0)
+    segment_fraction: float = option(
+        0.15,
+        "for full-GT datasets: share of frames at the start and the end used as the "
+        "TUM-MonoVO alignment segments",
+        low=0.01,
+        high=0.5,
+    )
+
+
+@dataclass
+class OutputConfig:
+    """What a run writes beside its trajectory."""
+
+    out_dir: str = option("runs/latest", "folder the run writes into")
+    save_points: bool = option(True, "write the final point cloud as points.ply")
+
+
+@dataclass
+class Config:
+    """Root of the configuration tree (``configs/default.yaml`` mirrors it)."""
+
+    dataset: DatasetConfig = option(default_factory=DatasetConfig)
+    evaluation: EvaluationConfig = option(default_factory=EvaluationConfig)
+    output: OutputConfig = option(default_factory=OutputConfig)
+    seed: int = option(0, "seed of every random choice of a run", low=0)
+
+
+# --------------------------------------------------------------------------------------
+# loading and validation
+# --------------------------------------------------------------------------------------
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    if origin in (tuple, list):
+        args = typing.get_args(tp)
+        inner = _type_name(args[0]) if args else "any"
+        return f"list of {inner}"
+    if tp is type(None):
+        return "null"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _where(key: str, source: str) -> str:
+    return f"'{key}' (from {source})" if source else f"'{key}'"
+
+
+def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; return it in canonical form."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key, source)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise ConfigError(
+            f"{_where(key, source)} must be {_type_name(tp)}, got {value!r}"
+        ) from (errors[0] if errors else None)
+    if dataclasses.is_dataclass(tp):
+        if isinstance(tp, type) and isinstance(value, tp):
+            return value
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{_where(key, source)} must be a mapping of {tp.__name__} keys")
+        return from_dict(tp, value, source=source, prefix=key)
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{_where(key, source)} must be {_type_name(tp)}, got {value!r}")
+        args = typing.get_args(tp)
+        inner = args[0] if args else Any
+        items = [_coerce(v, inner, f"{key}[{i}]", source) for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{_where(key, source)} must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{_where(key, source)} must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{_where(key, source)} must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{_where(key, source)} must be a string, got {value!r}")
+        return value
+    if typing.get_origin(tp) is dict or tp is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{_where(key, source)} must be a mapping, got {value!r}")
+        return dict(value)
+    raise ConfigError(f"{_where(key, source)}: unsupported config type {tp!r}")
+
+
+def _check_constraints(value: Any, meta: Mapping[str, Any], key: str, source: str) -> None:
+    choices = meta.get("choices")
+    if choices is not None and value is not None and value not in choices:
+        allowed = ", ".join(repr(c) for c in choices)
+        raise ConfigError(f"{_where(key, source)} is {value!r}; allowed values: {allowed}")
+    low, high = meta.get("low"), meta.get("high")
+    if (low is None and high is None) or value is None:
+        return
+    values = value if isinstance(value, (list, tuple)) else [value]
+    for v in values:
+        if not isinstance(v, (int, float)):
+            continue
+        if (low is not None and v < low) or (high is not None and v > high):
+            lo = "-inf" if low is None else low
+            hi = "inf" if high is None else high
+            raise ConfigError(f"{_where(key, source)} is {v!r}; allowed range: [{lo}, {hi}]")
+
+
+def from_dict(cls: type[T], data: Mapping[str, Any], source: str = "", prefix: str = "") -> T:
+    """Build and validate the dataclass ``cls`` from a (possibly partial) mapping.
+
+    Missing keys take the dataclass defaults; unknown keys, wrong types and values out
+    of range raise :class:`ConfigError` naming the dotted key and ``source``.
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{_where(prefix or '<root>', source)} must be a mapping")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        key = f"{prefix}.{unknown[0]}" if prefix else str(unknown[0])
+        allowed = ", ".join(sorted(fields))
+        raise ConfigError(f"unknown key {_where(key, source)}; known keys here: {allowed}")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name in data:
+            value = _coerce(data[name], hints[name], key, source)
+        elif f.default is not _MISSING:
+            value = f.default
+        elif f.default_factory is not _MISSING:
+            value = f.default_factory()
+        else:
+            raise ConfigError(f"missing required key {_where(key, source)}")
+        _check_constraints(value, f.metadata, key, source)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain, YAML-safe nested dict of a config dataclass (tuples become lists)."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(cfg)
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML mapping; a missing file or bad syntax is a ConfigError naming the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: config file not found")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f":{mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{p}{line}: invalid YAML ({getattr(exc, 'problem', exc)})") from exc
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: the top level must be a mapping of keys")
+    return data
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Split ``a.b.c=value`` into the key path and a YAML-parsed value."""
+    if "=" not in text:
+        raise ConfigError(f"override '{text}' must have the form key.sub=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override '{text}' has an empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"override '{text}': value is not valid YAML") from exc
+    return key.split("."), value
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """Return a copy of ``data`` with each ``key.sub=value`` override set in place."""
+    out = _deep_copy(data)
+    for text in overrides:
+        path, value = parse_override(text)
+        node = out
+        for part in path[:-1]:
+            child = node.get(part)
+            if not isinstance(child, dict):
+                child = {}
+                node[part] = child
+            node = child
+        node[path[-1]] = value
+    return out
+
+
+def _deep_copy(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _deep_copy(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return [_deep_copy(v) for v in d]
+    return d
+
+
+def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = _deep_copy(base)
+    for k, v in top.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = _deep_copy(v)
+    return out
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    cls: type[T] = Config,  # type: ignore[assignment]
+) -> T:
+    """Defaults ← YAML file ← dotted overrides, validated into ``cls``.
+
+    Errors from the file name the file; errors from overrides say ``--set``.
+    """
+    data: dict[str, Any] = {}
+    source = ""
+    if path is not None:
+        data = read_yaml(path)
+        source = str(path)
+        from_dict(cls, data, source=source)  # report file errors against the file
+    overrides = list(overrides)
+    if overrides:
+        return from_dict(cls, apply_overrides(data, overrides), source="--set")
+    return from_dict(cls, data, source=source)
+
+
+def merge_dicts(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    """Recursive merge of two plain mappings (``top`` wins); used by presets."""
+    return _merge(dict(base), top)
+
+
+def dump_config(cfg: Any, path: str | Path) -> None:
+    """Write the resolved configuration as YAML (``yaml.safe_dump`` of plain dicts)."""
+    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False, allow_unicode=True))
+
+
+def config_reference(cls: type = Config, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """Rows ``(key, type, default, help)`` describing every leaf of a config tree.
+
+    The configuration reference in ``docs/`` is generated from this, so it cannot drift
+    from the code.
+    """
+    rows: list[tuple[str, str, str, str]] = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            rows.extend(config_reference(tp, key))
+            continue
+        default = f.default if f.default is not _MISSING else f.default_factory()  # type: ignore[misc]
+        help_text = f.metadata.get("help", "")
+        extra = []
+        if f.metadata.get("choices"):
+            extra.append("one of " + ", ".join(str(c) for c in f.metadata["choices"]))
+        lo, hi = f.metadata.get("low"), f.metadata.get("high")
+        if lo is not None or hi is not None:
+            extra.append(f"range [{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]")
+        if extra:
+            help_text = f"{help_text} ({'; '.join(extra)})" if help_text else "; ".join(extra)
+        rows.append((key, _type_name(tp), repr(default), help_text))
+    return rows
