@@ -1,0 +1,97 @@
+"""FlowWorker: encode-once, keyframe cache and eviction, budget, errors, shutdown."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from flownorm_vo.flow.base import FlowField
+from flownorm_vo.flow.worker import FlowWorker
+
+
+class SplitSource:
+    """Encodes an image to its mean; the 'flow' is the difference of the two means."""
+
+    sigma = 1.0
+    name = "fake"
+
+    def __init__(self, delay_s: float = 0.0) -> None:
+        self.delay_s = delay_s
+        self.encoded: list[float] = []
+
+    def encode(self, image: np.ndarray) -> float:
+        time.sleep(self.delay_s)
+        value = float(image.mean())
+        self.encoded.append(value)
+        return value
+
+    def decode(self, host: float, target: float) -> FlowField:
+        flow = np.full((4, 4, 2), target - host, np.float32)
+        return FlowField(flow=flow, sigma=self.sigma, source=self.name)
+
+
+def _img(v: float) -> np.ndarray:
+    return np.full((8, 8), v, np.float32)
+
+
+def test_each_frame_encoded_once_and_flow_against_keyframe() -> None:
+    src = SplitSource()
+    with FlowWorker(src, budget_ms=2000) as w:
+        assert w.wait(w.submit(0, _img(10), None)) is None  # no reference yet
+        w.promote(0)
+        flows = [w.wait(w.submit(i, _img(10 + i), 0)) for i in range(1, 4)]
+        assert [f.flow[0, 0, 0] for f in flows] == [1.0, 2.0, 3.0]
+        assert w.encodes == 4 and src.encoded == [10, 11, 12, 13]
+        w.promote(3)
+        f = w.wait(w.submit(4, _img(20), 3))
+        assert f is not None and f.flow[0, 0, 0] == 7.0
+        w.evict(0)
+        w.wait(w.submit(5, _img(21), 0))  # evicted reference → no flow
+        assert w.cached_keyframes() == [3]
+
+
+def test_late_flow_is_counted_and_skipped() -> None:
+    src = SplitSource(delay_s=0.2)
+    w = FlowWorker(src, budget_ms=20)
+    w.submit(0, _img(1), None)
+    w.promote(0)
+    fut = w.submit(1, _img(2), 0)
+    assert w.wait(fut) is None
+    assert w.late == 1
+    assert fut.result(timeout=5).flow[0, 0, 0] == 1.0  # it still completes
+    w.close()
+
+
+def test_source_exception_surfaces_in_caller() -> None:
+    class Broken(SplitSource):
+        def decode(self, host: float, target: float) -> FlowField:
+            raise RuntimeError("decoder exploded")
+
+    with FlowWorker(Broken(), budget_ms=2000) as w:
+        w.submit(0, _img(1), None)
+        w.promote(0)
+        with pytest.raises(RuntimeError, match="decoder exploded"):
+            w.wait(w.submit(1, _img(2), 0))
+
+
+def test_predict_only_source_and_clean_shutdown() -> None:
+    class Predictor:
+        sigma = 2.0
+
+        def predict(self, host: np.ndarray, target: np.ndarray) -> FlowField:
+            d = float(target.mean() - host.mean())
+            return FlowField(flow=np.full((2, 2, 2), d, np.float32), sigma=2.0, source="p")
+
+    before = threading.active_count()
+    w = FlowWorker(Predictor(), budget_ms=2000)
+    w.submit(0, _img(5), None)
+    w.promote(0)
+    assert w.wait(w.submit(1, _img(8), 0)).flow[0, 0, 1] == 3.0
+    w.close()
+    w.close()  # idempotent
+    assert threading.active_count() == before
+    with pytest.raises(RuntimeError):
+        w.submit(2, _img(1), 0)
