@@ -1,0 +1,111 @@
+"""OpenCV DIS optical flow (Kroeger et al. 2016) as a flow source with a measured σ.
+
+A classical, weight-free flow source: the baseline against the learned network and the
+default when no weights are available. Images are converted to 8 bit and resized to a
+working resolution; the returned field lives on that grid.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import cv2
+import numpy as np
+
+from flownorm_vo.flow.base import FlowField
+
+__all__ = ["DIS_PRESETS", "MEASURED_SIGMA", "DisFlowSource", "to_uint8"]
+
+DIS_PRESETS: dict[str, int] = {
+    "ultrafast": cv2.DISOpticalFlow_PRESET_ULTRAFAST,
+    "fast": cv2.DISOpticalFlow_PRESET_FAST,
+    "medium": cv2.DISOpticalFlow_PRESET_MEDIUM,
+}
+
+# σ = RMS end-point error (flownorm.md §3) in pixels of the working grid, keyed by
+# (preset, working width, working height). Measured 2026-12-14 by
+#   python scripts/measure_flow_sigma.py --pairs 200 --seed 1000 --out out/flow_sigma.json
+# on 200 held-out rendered pairs (seeds 1000+, random room scenes of flownorm_vo.synth,
+# 640×480, fx = 480, relative motion ≤ 8° and ≤ 0.3 m, sensor noise σ = 2 grey levels;
+# opencv 5.1.0). σ is dominated by the large-displacement tail (> 20 px); with motion
+# ≤ 4° / 0.15 m it is 1.5 px (medium, 320×240). Table and split: docs/flow.md.
+MEASURED_SIGMA: dict[tuple[str, int, int], float] = {
+    ("ultrafast", 320, 240): 11.95,
+    ("fast", 320, 240): 10.82,
+    ("medium", 320, 240): 9.39,
+    ("ultrafast", 160, 120): 6.86,
+    ("fast", 160, 120): 6.23,
+    ("medium", 160, 120): 5.19,
+}
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """(H, W) float irradiance on 0..255 → uint8, rounded and clipped; NaN → 0."""
+    img = np.nan_to_num(np.asarray(image, dtype=np.float32), nan=0.0)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+class DisFlowSource:
+    """Host → target flow by OpenCV's Dense Inverse Search.
+
+    preset: "ultrafast" | "fast" | "medium" (OpenCV presets).
+    working_size: (W, H) the images are resized to before DIS (area averaging); None
+        keeps the input size. The field is returned on this grid.
+    sigma: σ in working-grid pixels; None takes the measured value for (preset,
+        working_size) from :data:`MEASURED_SIGMA` (a ValueError if there is none).
+    """
+
+    def __init__(
+        self,
+        preset: str = "medium",
+        working_size: tuple[int, int] | None = (320, 240),
+        sigma: float | None = None,
+        name: str = "dis",
+    ) -> None:
+        if preset not in DIS_PRESETS:
+            raise ValueError(f"unknown DIS preset {preset!r}; choose from {sorted(DIS_PRESETS)}")
+        if working_size is not None and (working_size[0] < 8 or working_size[1] < 8):
+            raise ValueError(f"working_size must be at least 8x8, got {working_size}")
+        if sigma is None:
+            if working_size is None:
+                raise ValueError("sigma must be given when working_size is None (native size)")
+            key = (preset, int(working_size[0]), int(working_size[1]))
+            if key not in MEASURED_SIGMA:
+                raise ValueError(
+                    f"no measured sigma for DIS {key}; pass sigma= or measure it with "
+                    "scripts/measure_flow_sigma.py"
+                )
+            sigma = MEASURED_SIGMA[key]
+        if not sigma > 0.0:
+            raise ValueError(f"sigma must be > 0, got {sigma}")
+        self.name = name
+        self.preset = preset
+        self.working_size = None if working_size is None else (int(working_size[0]),
+                                                               int(working_size[1]))
+        self.sigma = float(sigma)
+        self._dis = cv2.DISOpticalFlow.create(DIS_PRESETS[preset])
+        self._lock = threading.Lock()  # one cv2 DIS object is not safe to share across threads
+
+    def _prepare(self, image: np.ndarray) -> np.ndarray:
+        img = np.asarray(image)
+        if img.ndim != 2:
+            raise ValueError(f"DIS expects a grey (H, W) image, got {img.shape}")
+        if self.working_size is not None and (img.shape[1], img.shape[0]) != self.working_size:
+            img = cv2.resize(
+                np.asarray(img, dtype=np.float32), self.working_size, interpolation=cv2.INTER_AREA
+            )
+        return to_uint8(img)
+
+    def predict(self, host_image: np.ndarray, target_image: np.ndarray) -> FlowField:
+        """Flow host → target on the working grid (Hw, Ww, 2) float32, σ in those pixels."""
+        if np.shape(host_image) != np.shape(target_image):
+            raise ValueError(
+                f"host and target images differ in size: {np.shape(host_image)} vs "
+                f"{np.shape(target_image)}"
+            )
+        a = self._prepare(host_image)
+        b = self._prepare(target_image)
+        with self._lock:
+            flow = self._dis.calc(a, b, None)
+        return FlowField(flow=np.asarray(flow, dtype=np.float32), sigma=self.sigma,
+                         source=f"{self.name}-{self.preset}")
