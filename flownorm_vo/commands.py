@@ -50,7 +50,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     cfg = load_preset(args.preset)
     info = render_sequence(cfg, args.out, frames=args.frames, seed=args.seed)
-    print(f"rendered {info.frames} frames to {args.out}")
+    print(f"rendered {info.n_frames} frames ({info.width}x{info.height}) to {args.out}")
     return 0
 
 
@@ -111,7 +111,7 @@ def evaluate_files(est_path: str, gt_path: str, cfg: Config) -> dict[str, Any]:
     out["e_align"] = al.e_align
     out["e_rmse"] = al.e_rmse
     out["e_scale"] = al.e_s
-    out["e_rot_deg"] = al.e_r
+    out["e_rot_deg"] = al.e_r_deg
     out["e_trans"] = al.e_t
     return out
 
