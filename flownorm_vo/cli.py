@@ -44,6 +44,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="handheld_room", help="renderer preset")
     _add_config_args(p)
 
+    p = sub.add_parser("run", help="run the VO on a dataset folder")
+    p.add_argument("path", help="TUM-MonoVO, ICL-NUIM or image folder (with calibration.yaml)")
+    p.add_argument("--out", default=None, help="output folder (default: output.out_dir)")
+    p.add_argument("--method", choices=("dso", "flowinit", "flownorm"), help="tracking method")
+    p.add_argument("--flow", choices=("network", "dis", "oracle", "none"), help="flow source")
+    p.add_argument("--skip", type=int, help="keep every k-th frame")
+    p.add_argument("--start", type=int, help="first frame index")
+    p.add_argument("--end", type=int, help="stop before this frame index")
+    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_config_args(p)
+
     p = sub.add_parser("synth", help="render a synthetic sequence in the TUM-MonoVO layout")
     p.add_argument("--preset", default="handheld_room", help="preset name or YAML path")
     p.add_argument("--frames", type=int, default=None, help="number of frames (preset default)")

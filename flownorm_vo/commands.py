@@ -14,7 +14,39 @@ from flownorm_vo.errors import InputError
 
 
 def _load(args: argparse.Namespace) -> Config:
-    return load_config(getattr(args, "config", None), getattr(args, "overrides", []))
+    """Defaults ← --config ← the command's own flags ← --set (the most specific wins)."""
+    flags = []
+    for attr, key in (("method", "method"), ("flow", "flow.source"), ("skip", "dataset.skip"),
+                      ("start", "dataset.start"), ("end", "dataset.end"),
+                      ("max_frames", "dataset.max_frames")):
+        value = getattr(args, attr, None)
+        if value is not None:
+            flags.append(f"{key}={value}")
+    if getattr(args, "out", None) and args.command == "run":
+        flags.append(f"output.out_dir={args.out}")
+    return load_config(getattr(args, "config", None), [*flags, *getattr(args, "overrides", [])])
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run the VO on a dataset folder and print where the results are."""
+    from flownorm_vo.run import run_sequence
+
+    cfg = _load(args)
+    summary = run_sequence(args.path, cfg, cfg.output.out_dir, progress=not args.no_progress)
+    _print_summary(summary, cfg.output.out_dir)
+    return 0
+
+
+def _print_summary(summary: dict[str, Any], out_dir: str | Path) -> None:
+    keys = ("status", "frames", "frames_tracked", "keyframes", "losses", "fps")
+    parts = [f"{k}={summary[k]:.1f}" if isinstance(summary.get(k), float) else f"{k}={summary.get(k)}"
+             for k in keys if k in summary]
+    print("  ".join(parts))
+    metrics = summary.get("metrics") or {}
+    if "ate_rmse" in metrics:
+        print(f"ATE (Sim3) {metrics['ate_rmse']:.4f} = {metrics['ate_percent']:.2f} % of "
+              f"{metrics['gt_length']:.2f} trajectory length; e_align {metrics['e_align']:.4f}")
+    print(f"results in {out_dir}")
 
 
 def cmd_config(args: argparse.Namespace) -> int:

@@ -25,6 +25,9 @@ from typing import Any, TypeVar
 import yaml
 
 from flownorm_vo.errors import ConfigError
+from flownorm_vo.frontend.initializer import InitializerConfig
+from flownorm_vo.frontend.keyframes import KeyframePolicyConfig
+from flownorm_vo.frontend.tracker import TrackerConfig
 
 T = TypeVar("T")
 
@@ -100,10 +103,55 @@ class OutputConfig:
 
 
 @dataclass
+class TrackingConfig:
+    """Frame tracking around the tracker itself: the trial ladder."""
+
+    rotation_tries: int = option(
+        26, "DSO's small rotation perturbations added to the trial ladder", low=0, high=26
+    )
+
+
+@dataclass
+class MappingConfig:
+    """Keyframe window and point management."""
+
+    max_keyframes: int = option(7, "keyframes in the window (DSO maxFrames)", low=2)
+    immature_density: int = option(1500, "immature points selected per new keyframe", low=10)
+    point_density: int = option(2000, "active points wanted in the window", low=10)
+
+
+@dataclass
+class FlowConfig:
+    """Where keyframe→frame flow comes from (FlowNorm, FlowInit, flow initializer)."""
+
+    source: str = option(
+        "dis", "flow source", choices=("network", "dis", "oracle", "none")
+    )
+    dis_preset: str = option("medium", "OpenCV DIS preset", choices=("ultrafast", "fast", "medium"))
+    dis_width: int = option(320, "DIS working width (pixels)", low=16)
+    dis_height: int = option(240, "DIS working height (pixels)", low=16)
+    sigma: float | None = option(None, "override the source's σ (pixels of its grid)", low=0.0)
+    oracle_sigma: float = option(0.5, "σ of the ground-truth oracle flow", low=0.0)
+    budget_ms: float = option(30.0, "longest wait for flow in real-time mode", low=0.0)
+
+
+@dataclass
 class Config:
     """Root of the configuration tree (``configs/default.yaml`` mirrors it)."""
 
+    method: str = option(
+        "flownorm",
+        "tracking method: dso (no flow), flowinit (flow pose added to the trial ladder), "
+        "flownorm (flow-weighted coarse levels)",
+        choices=("dso", "flowinit", "flownorm"),
+    )
     dataset: DatasetConfig = option(default_factory=DatasetConfig)
+    flow: FlowConfig = option(default_factory=FlowConfig)
+    tracker: TrackerConfig = option(default_factory=TrackerConfig)
+    tracking: TrackingConfig = option(default_factory=TrackingConfig)
+    initializer: InitializerConfig = option(default_factory=InitializerConfig)
+    keyframes: KeyframePolicyConfig = option(default_factory=KeyframePolicyConfig)
+    mapping: MappingConfig = option(default_factory=MappingConfig)
     evaluation: EvaluationConfig = option(default_factory=EvaluationConfig)
     output: OutputConfig = option(default_factory=OutputConfig)
     seed: int = option(0, "seed of every random choice of a run", low=0)
@@ -233,7 +281,13 @@ def from_dict(cls: type[T], data: Mapping[str, Any], source: str = "", prefix: s
             raise ConfigError(f"missing required key {_where(key, source)}")
         _check_constraints(value, f.metadata, key, source)
         kwargs[name] = value
-    return cls(**kwargs)
+    try:
+        obj = cls(**kwargs)
+        if hasattr(obj, "validate"):  # dataclasses with cross-field checks
+            obj.validate()
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (in {source or 'defaults'})") from exc
+    return obj
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -61,8 +61,10 @@ def test_file_errors_name_key_and_file(tmp_path: Path, text: str, expected: str)
 def test_override_errors_name_the_override() -> None:
     with pytest.raises(ConfigError, match=r"'dataset.skip' \(from --set\) must be an integer"):
         load_config(None, ["dataset.skip=fast"])
-    with pytest.raises(ConfigError, match="unknown key 'tracker'"):
-        load_config(None, ["tracker.max_iterations=3"])
+    with pytest.raises(ConfigError, match="unknown key 'trackr'"):
+        load_config(None, ["trackr.max_iterations=3"])
+    with pytest.raises(ConfigError, match=r"init\.max_frames must be >= 1.*--set"):
+        load_config(None, ["initializer.max_frames=0"])
     with pytest.raises(ConfigError, match=r"key\.sub=value"):
         load_config(None, ["dataset.skip"])
 

@@ -1,0 +1,198 @@
+"""Run the VO on a dataset folder: the frame loop, its sinks, and the final scoring.
+
+Used by ``flownorm-vo run`` and ``flownorm-vo demo``. Every run writes into its output
+folder the resolved ``config.yaml`` first, then ``trajectory.txt`` frame by frame, and
+at the end ``keyframes.txt``, ``points.ply`` and ``summary.json`` (with the metrics
+against ground truth when the dataset has it). An interrupted or failed run closes its
+sinks with that status, so what was computed stays on disk.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flownorm_vo.config import Config, dump_config
+from flownorm_vo.errors import ConfigError, FlownormError, InputError
+
+log = logging.getLogger(__name__)
+
+
+def make_flow_source(cfg: Config) -> Any:
+    """The flow source the config names (None for ``none`` or ``oracle``: see run loop)."""
+    fc = cfg.flow
+    if fc.source == "dis":
+        from flownorm_vo.flow.dis import DisFlowSource
+
+        return DisFlowSource(preset=fc.dis_preset, working_size=(fc.dis_width, fc.dis_height),
+                             sigma=fc.sigma)
+    if fc.source == "network":
+        from flownorm_vo.flow.network_source import NetworkFlowSource
+
+        return NetworkFlowSource(sigma=fc.sigma)
+    return None
+
+
+class SequenceOracleFlow:
+    """Ground-truth keyframe→frame flow of a rendered sequence (depth maps + GT poses)."""
+
+    def __init__(self, root: Path, K: np.ndarray, T_world_cam: np.ndarray, sigma: float) -> None:
+        self.root = root
+        self.K = K
+        self.T_world_cam = T_world_cam
+        self.sigma = sigma
+        self._depth_cache: dict[int, np.ndarray] = {}
+
+    def depth(self, index: int) -> np.ndarray:
+        if index not in self._depth_cache:
+            path = self.root / "depth" / f"{index:05d}.npy"
+            if not path.is_file():
+                raise InputError(path, "oracle flow needs the rendered depth maps "
+                                 "(render with depth output enabled)")
+            self._depth_cache = {index: np.load(path).astype(np.float32)}
+        return self._depth_cache[index]
+
+    def flow(self, host_index: int, target_index: int) -> Any:
+        from flownorm_vo.flow.base import FlowField
+        from flownorm_vo.flow.oracle import fill_invalid, flow_from_depth
+
+        T = np.linalg.inv(self.T_world_cam[target_index]) @ self.T_world_cam[host_index]
+        flow, valid = flow_from_depth(self.depth(host_index), self.K, T)
+        return FlowField(flow=fill_invalid(flow, valid), sigma=self.sigma, source="oracle",
+                         valid=valid)
+
+
+def run_sequence(
+    path: str | Path,
+    cfg: Config,
+    out_dir: str | Path,
+    progress: bool = True,
+    extra_sinks: list[Any] | None = None,
+) -> dict[str, Any]:
+    """Run the configured VO over a dataset; returns the final summary dict."""
+    from flownorm_vo.datasets import DatasetOptions, open_dataset
+    from flownorm_vo.output.base import SinkGroup
+    from flownorm_vo.output.files import RunFolderSink
+    from flownorm_vo.output.progress import ProgressSink
+    from flownorm_vo.system import System
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out / "config.yaml")
+    d = cfg.dataset
+    ds = open_dataset(path, DatasetOptions(start=d.start, end=d.end, skip=d.skip,
+                                           max_frames=d.max_frames, photometric=d.photometric,
+                                           prefetch=d.prefetch))
+    oracle = None
+    flow_source = None
+    if cfg.method != "dso" or cfg.initializer.method == "flow":
+        if cfg.flow.source == "oracle":
+            gt = ds.ground_truth
+            if gt is None:
+                raise ConfigError("flow.source=oracle needs a dataset with ground truth")
+            oracle = _make_oracle(Path(path), ds, cfg)
+        elif cfg.flow.source == "none":
+            if cfg.method != "dso":
+                raise ConfigError(f"method {cfg.method} needs a flow source (flow.source=none)")
+        else:
+            flow_source = make_flow_source(cfg)
+    files = RunFolderSink(out, save_points=cfg.output.save_points)
+    sinks = [files, ProgressSink(total=len(ds), enabled=progress), *(extra_sinks or [])]
+    group = SinkGroup(sinks)
+    system = System(cfg, ds.K, ds.width, ds.height,
+                    flow_source=flow_source or (_OracleShim(oracle) if oracle else None),
+                    sinks=group)
+    group.on_start({
+        "dataset": str(path), "layout": ds.layout, "frames_total": len(ds),
+        "width": ds.width, "height": ds.height, "K": np.asarray(ds.K).tolist(),
+        "method": cfg.method, "flow_source": cfg.flow.source,
+        "ground_truth": ds.ground_truth,
+    })
+    status, error = "finished", None
+    try:
+        for rec in ds:
+            flow = None
+            if oracle is not None and system.initialized:
+                flow = oracle.flow(system.reference.frame_index, rec.index)
+            system.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms, flow=flow)
+    except KeyboardInterrupt:
+        status, error = "interrupted", "interrupted by the user"
+        raise
+    except FlownormError as exc:
+        status, error = "failed", str(exc)
+        raise
+    except Exception as exc:
+        status, error = "failed", f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        counters = system.finish(status, error)
+        if hasattr(ds, "close"):
+            ds.close()
+    summary = json.loads((out / "summary.json").read_text())
+    summary.update(counters)
+    if ds.ground_truth is not None and (out / "trajectory.txt").stat().st_size > 0:
+        summary["metrics"] = _score(out, ds, cfg)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_plain))
+    return summary
+
+
+class _OracleShim:
+    """Lets the initializer's flow path use the oracle (host = its first frame)."""
+
+    def __init__(self, oracle: SequenceOracleFlow) -> None:
+        self.oracle = oracle
+        self.sigma = oracle.sigma
+
+    def predict(self, host: np.ndarray, target: np.ndarray) -> Any:
+        raise ConfigError("flow.source=oracle is only available through the run loop")
+
+
+def _make_oracle(root: Path, ds: Any, cfg: Config) -> SequenceOracleFlow:
+    from flownorm_vo.trajectory import read_tum
+
+    gt_file = root / "groundtruth.txt"
+    if not gt_file.is_file():
+        raise InputError(gt_file, "flow.source=oracle needs the renderer's groundtruth.txt")
+    traj = read_tum(gt_file)
+    return SequenceOracleFlow(root, np.asarray(ds.K, np.float64), traj.T_world_cam,
+                              cfg.flow.oracle_sigma)
+
+
+def _score(out: Path, ds: Any, cfg: Config) -> dict[str, Any]:
+    from flownorm_vo.evaluation.metrics import (
+        alignment_error,
+        ate,
+        make_segment_gt,
+        trajectory_length,
+    )
+    from flownorm_vo.trajectory import read_tum
+
+    est = read_tum(out / "trajectory.txt")
+    gt = ds.ground_truth
+    valid = gt.valid_mask()
+    res: dict[str, Any] = {"frames_estimated": len(est)}
+    if valid.sum() >= 3 and len(est) >= 3:
+        gtv = gt.subset(np.flatnonzero(valid))
+        try:
+            a = ate(est, gtv, align=cfg.evaluation.align, max_diff=cfg.evaluation.max_time_diff)
+            length = trajectory_length(gtv)
+            res.update(ate_rmse=a.rmse, ate_matched=a.n, gt_length=length,
+                       ate_percent=100.0 * a.rmse / length if length > 0 else float("nan"))
+        except ValueError as exc:
+            res["ate_error"] = str(exc)
+    sync = gt if not valid.all() else make_segment_gt(gt, cfg.evaluation.segment_fraction)
+    al = alignment_error(est, sync)
+    res.update(e_align=al.e_align, e_scale=al.e_s, e_rot_deg=al.e_r_deg, e_rmse=al.e_rmse)
+    return res
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return str(v)

@@ -1,0 +1,616 @@
+"""The VO pipeline: owns the frame loop state — initialise, track, decide keyframes, map.
+
+One frame goes through :meth:`System.process`:
+
+1. build its pyramid;
+2. not initialised → feed the initializer; on success the first frame and this one
+   become the first two keyframes;
+3. else track it against the newest keyframe (whose depth map holds the active points
+   of the whole window) from DSO's ladder of trial poses, with FlowNorm weights on the
+   coarsest levels (``method: flownorm``) or a FlowInit pose added to the ladder
+   (``method: flowinit``); a failed track is a loss: the outputs are told, the window is
+   dropped and initialisation restarts at this frame, anchored at the last good pose;
+4. keyframe decision (DSO's rule); a keyframe traces the window's immature points,
+   activates the converged ones, drops a keyframe when the window is full and selects
+   new immature points; any other frame only refines the immature points.
+
+Active points get their inverse depth from the immature-point filter; the windowed
+bundle adjustment replaces that behind :class:`Mapper` (the seam for the BA issue).
+
+Convention: ``T_world_cam`` is camera-to-world; trial poses and tracker results are
+``T_target_host`` with the newest keyframe as host. Brightness: every frame has an
+absolute affine ``(A, B)`` with ``I_frame ≈ exp(A)·I_first + B`` (exposure folded in),
+so the host→target transfer is ``α = A_t − A_h``, ``β = B_t − exp(α)·B_h``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flownorm_vo.flow.base import FlowField
+from flownorm_vo.frontend.immature import (
+    ImmaturePoints,
+    activation_candidates,
+    idepth_estimate,
+    removal_mask,
+    trace,
+)
+from flownorm_vo.frontend.initializer import Initializer
+from flownorm_vo.frontend.keyframes import needs_keyframe
+from flownorm_vo.frontend.pixel_selection import PixelSelector
+from flownorm_vo.frontend.pyramid import Pyramid
+from flownorm_vo.frontend.tracker import CoarseTracker, TrackResult
+from flownorm_vo.geometry.lie import se3_exp, se3_log
+from flownorm_vo.geometry.transforms import quat_to_rot
+from flownorm_vo.output.base import FrameResult, KeyframeRecord, Sink
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------------------
+# state records
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class ActivePoints:
+    """Active points of one host keyframe (structure of arrays, level-0 host pixels)."""
+
+    u: np.ndarray
+    v: np.ndarray
+    idepth: np.ndarray
+
+    @classmethod
+    def empty(cls) -> ActivePoints:
+        z = np.zeros(0, np.float64)
+        return cls(z.copy(), z.copy(), z.copy())
+
+    def __len__(self) -> int:
+        return int(self.u.shape[0])
+
+    def append(self, u: np.ndarray, v: np.ndarray, idepth: np.ndarray) -> None:
+        self.u = np.concatenate([self.u, np.asarray(u, np.float64)])
+        self.v = np.concatenate([self.v, np.asarray(v, np.float64)])
+        self.idepth = np.concatenate([self.idepth, np.asarray(idepth, np.float64)])
+
+
+@dataclass
+class Keyframe:
+    """A keyframe of the window: its image pyramid, pose, brightness and points."""
+
+    frame_index: int
+    timestamp: float
+    pyramid: Pyramid
+    T_world_cam: np.ndarray
+    affine: np.ndarray  # absolute (A, B)
+    immature: ImmaturePoints
+    active: ActivePoints = field(default_factory=ActivePoints.empty)
+    first_rmse: float = math.nan
+    frames_tracked: int = 0
+
+
+@dataclass
+class FrameShell:
+    """What is kept of every tracked frame (DSO's FrameShell): pose and brightness."""
+
+    frame_index: int
+    timestamp: float
+    T_world_cam: np.ndarray
+    affine: np.ndarray
+    exposure: float | None
+
+
+def relative_affine(host: np.ndarray, target: np.ndarray) -> tuple[float, float]:
+    """(α, β) with I_target ≈ exp(α)·I_host + β from two absolute (A, B)."""
+    alpha = float(target[0] - host[0])
+    beta = float(target[1] - math.exp(alpha) * host[1])
+    return alpha, beta
+
+
+def compose_affine(host: np.ndarray, alpha: float, beta: float) -> np.ndarray:
+    """Absolute (A, B) of a target tracked with (α, β) against ``host``."""
+    return np.array([host[0] + alpha, beta + math.exp(alpha) * host[1]])
+
+
+def _rotation_deltas(delta: float) -> list[np.ndarray]:
+    """DSO's 26 small rotations: quaternions (1, ±δ, ±δ, ±δ) over 1, 2 and 3 axes."""
+    out: list[np.ndarray] = []
+    signs = (-1.0, 1.0)
+    for axis in range(3):
+        for s in signs:
+            q = np.zeros(3)
+            q[axis] = s * delta
+            out.append(q)
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        for sa in signs:
+            for sb in signs:
+                q = np.zeros(3)
+                q[a], q[b] = sa * delta, sb * delta
+                out.append(q)
+    for sa in signs:
+        for sb in signs:
+            for sc in signs:
+                out.append(np.array([sa, sb, sc]) * delta)
+    rots = []
+    for q in out:
+        R = quat_to_rot(np.array([q[0], q[1], q[2], 1.0]))
+        T = np.eye(4)
+        T[:3, :3] = R
+        rots.append(T)
+    return rots
+
+
+_ROT_DELTAS = _rotation_deltas(0.02)
+
+
+def trial_poses(
+    T_last_ref: np.ndarray | None,
+    T_prelast_last: np.ndarray | None,
+    n_rotations: int = 26,
+) -> list[np.ndarray]:
+    """DSO's trial ladder ``T_target_ref`` for a new frame (``trackNewCoarse``).
+
+    T_last_ref: previous frame from the reference keyframe (``lastF_2_slast``);
+    T_prelast_last: the motion of the frame before (``slast_2_sprelast``), assumed again.
+    Without history only identity is tried.
+    """
+    if T_last_ref is None:
+        return [np.eye(4)]
+    tries: list[np.ndarray] = []
+    if T_prelast_last is None:
+        T_prelast_last = np.eye(4)
+    V_inv = np.linalg.inv(T_prelast_last)  # constant velocity: T_new_last
+    const = V_inv @ T_last_ref
+    tries.append(const)  # constant motion
+    tries.append(V_inv @ V_inv @ T_last_ref)  # double motion (a frame skipped)
+    half = np.linalg.inv(se3_exp(0.5 * se3_log(T_prelast_last)))
+    tries.append(half @ T_last_ref)  # half motion
+    tries.append(T_last_ref.copy())  # zero motion from the last frame
+    tries.append(np.eye(4))  # zero motion from the keyframe
+    for R in _ROT_DELTAS[:n_rotations]:
+        tries.append(const @ R)
+    return tries
+
+
+# --------------------------------------------------------------------------------------
+# the mapper: activation, window management, new immature points (BA slots in here)
+# --------------------------------------------------------------------------------------
+
+
+class Mapper:
+    """Keeps the keyframe window: immature tracing, activation, marginalisation.
+
+    Without bundle adjustment active points keep the inverse depth of the immature
+    filter; the BA issue replaces :meth:`optimize` (now a no-op) and refines them.
+    """
+
+    def __init__(self, cfg: Any, K: np.ndarray, width: int, height: int, seed: int) -> None:
+        self.cfg = cfg
+        self.K = K
+        self.Kinv = np.linalg.inv(K)
+        self.width = width
+        self.height = height
+        self.window: list[Keyframe] = []
+        self.selector = PixelSelector(seed=seed)
+        self.min_act_dist = 2.0
+        self.map_points: list[np.ndarray] = []  # world points of keyframes that left
+
+    # ---------------------------------------------------------------- queries
+    def n_active(self) -> int:
+        return sum(len(kf.active) for kf in self.window)
+
+    def project_active_into(self, ref: Keyframe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All active points of the window as (u, v, idepth) in the reference keyframe."""
+        us, vs, ds = [], [], []
+        T_ref_world = np.linalg.inv(ref.T_world_cam)
+        for kf in self.window:
+            if len(kf.active) == 0:
+                continue
+            T = T_ref_world @ kf.T_world_cam
+            u, v, d = self._transfer(kf.active.u, kf.active.v, kf.active.idepth, T)
+            us.append(u)
+            vs.append(v)
+            ds.append(d)
+        if not us:
+            z = np.zeros(0)
+            return z, z.copy(), z.copy()
+        u, v, d = np.concatenate(us), np.concatenate(vs), np.concatenate(ds)
+        ok = (
+            np.isfinite(u) & np.isfinite(v) & (d > 0)
+            & (u >= 2) & (v >= 2) & (u < self.width - 3) & (v < self.height - 3)
+        )
+        return u[ok], v[ok], d[ok]
+
+    def _transfer(
+        self, u: np.ndarray, v: np.ndarray, idepth: np.ndarray, T_target_host: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rays = self.Kinv @ np.stack([u, v, np.ones_like(u)])
+        R, t = T_target_host[:3, :3], T_target_host[:3, 3:4]
+        p = R @ rays + t * idepth[None, :]  # homogeneous point scaled by idepth
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = p[2]
+            uu = self.K[0, 0] * p[0] / z + self.K[0, 2]
+            vv = self.K[1, 1] * p[1] / z + self.K[1, 2]
+            d = idepth / z
+        return uu, vv, np.where(z > 0, d, -1.0)
+
+    def world_points(self, include_map: bool = True) -> np.ndarray:
+        """(N, 3) world positions of the active points (and of the map that left)."""
+        pts = list(self.map_points) if include_map else []
+        for kf in self.window:
+            pts.append(self._world(kf))
+        pts = [p for p in pts if len(p)]
+        return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+    def _world(self, kf: Keyframe) -> np.ndarray:
+        a = kf.active
+        if len(a) == 0:
+            return np.zeros((0, 3))
+        rays = self.Kinv @ np.stack([a.u, a.v, np.ones_like(a.u)])
+        p_cam = rays / a.idepth[None, :]
+        R, t = kf.T_world_cam[:3, :3], kf.T_world_cam[:3, 3:4]
+        return (R @ p_cam + t).T
+
+    # ---------------------------------------------------------------- updates
+    def new_immature(self, pyr: Pyramid) -> ImmaturePoints:
+        dx = [pyr.img3[lvl][:, :, 1] for lvl in range(3)]
+        dy = [pyr.img3[lvl][:, :, 2] for lvl in range(3)]
+        mask = self.selector.select(dx, dy, self.cfg.immature_density)
+        return ImmaturePoints.from_selection(pyr.images[0], dx[0], dy[0], mask)
+
+    def trace_all(self, pyr: Pyramid, T_world_cam: np.ndarray, affine: np.ndarray) -> None:
+        """Trace the immature points of every window keyframe in a new frame."""
+        T_cam_world = np.linalg.inv(T_world_cam)
+        for kf in self.window:
+            if len(kf.immature) == 0:
+                continue
+            T = T_cam_world @ kf.T_world_cam
+            alpha, beta = relative_affine(kf.affine, affine)
+            trace(kf.immature, pyr.img3[0], self.K, T, (math.exp(alpha), beta))
+
+    def activate(self, newest: Keyframe) -> int:
+        """Activate converged immature points, keeping DSO-like spacing in the newest KF."""
+        import cv2
+
+        cfg = self.cfg
+        n_have = self.n_active()
+        ratio = n_have / max(cfg.point_density, 1)
+        if ratio < 0.66:
+            self.min_act_dist -= 0.8
+        elif ratio < 0.8:
+            self.min_act_dist -= 0.5
+        elif ratio < 0.9:
+            self.min_act_dist -= 0.2
+        elif ratio < 1.0:
+            self.min_act_dist -= 0.1
+        if ratio > 1.5:
+            self.min_act_dist += 0.8
+        elif ratio > 1.3:
+            self.min_act_dist += 0.5
+        elif ratio > 1.15:
+            self.min_act_dist += 0.2
+        elif ratio > 1.0:
+            self.min_act_dist += 0.1
+        self.min_act_dist = float(np.clip(self.min_act_dist, 0.0, 4.0))
+
+        # occupancy of the existing active points at half resolution (CoarseDistanceMap)
+        w1, h1 = self.width // 2, self.height // 2
+        occ = np.full((h1, w1), 255, np.uint8)
+        u, v, _ = self.project_active_into(newest)
+        iu = np.clip((u * 0.5).astype(int), 0, w1 - 1)
+        iv = np.clip((v * 0.5).astype(int), 0, h1 - 1)
+        occ[iv, iu] = 0
+        T_new_world = np.linalg.inv(newest.T_world_cam)
+        activated = 0
+        for kf in self.window:
+            imm = kf.immature
+            if len(imm) == 0:
+                continue
+            cand = activation_candidates(imm)
+            if cand.size:
+                d_est = idepth_estimate(imm)[cand].astype(np.float64)
+                T = T_new_world @ kf.T_world_cam
+                pu, pv, pd = self._transfer(
+                    imm.u[cand].astype(np.float64), imm.v[cand].astype(np.float64), d_est, T
+                )
+                inside = (
+                    np.isfinite(pu) & np.isfinite(pv) & (pd > 0)
+                    & (pu >= 0) & (pv >= 0) & (pu < self.width - 1) & (pv < self.height - 1)
+                )
+                dist = cv2.distanceTransform(occ, cv2.DIST_L2, 3) if (occ == 0).any() else None
+                take = np.zeros(cand.size, bool)
+                for j in np.flatnonzero(inside):  # few hundred candidates per keyframe
+                    x, y = int(pu[j] * 0.5), int(pv[j] * 0.5)
+                    ptype = float(imm.point_type[cand[j]])
+                    if dist is not None and dist[y, x] < self.min_act_dist * ptype:
+                        continue
+                    take[j] = True
+                    if occ[y, x] != 0:
+                        occ[y, x] = 0
+                        if dist is not None:
+                            # points activated in this pass count for the spacing too
+                            y0, y1 = max(0, y - 4), min(h1, y + 5)
+                            x0, x1 = max(0, x - 4), min(w1, x + 5)
+                            yy, xx = np.mgrid[y0:y1, x0:x1]
+                            np.minimum(dist[y0:y1, x0:x1],
+                                       np.hypot(yy - y, xx - x).astype(np.float32),
+                                       out=dist[y0:y1, x0:x1])
+                sel = cand[take]
+                kf.active.append(imm.u[sel], imm.v[sel], d_est[take])
+                activated += int(sel.size)
+                keep = np.ones(len(imm), bool)
+                keep[sel] = False
+            else:
+                keep = np.ones(len(imm), bool)
+            keep &= ~removal_mask(imm)
+            kf.immature = imm.subset(keep)
+        return activated
+
+    def add_keyframe(self, kf: Keyframe) -> list[Keyframe]:
+        """Insert a keyframe; return the keyframes that left the window."""
+        self.window.append(kf)
+        gone: list[Keyframe] = []
+        while len(self.window) > self.cfg.max_keyframes:
+            victim = self._choose_marginalized()
+            self.window.remove(victim)
+            gone.append(victim)
+            self.map_points.append(self._world(victim))
+        return gone
+
+    def _choose_marginalized(self) -> Keyframe:
+        """DSO's distance score: far from the newest keyframe, close to the others."""
+        newest = self.window[-1]
+        pos = [kf.T_world_cam[:3, 3] for kf in self.window]
+        best, best_score = self.window[0], -math.inf
+        for i, kf in enumerate(self.window[:-1]):
+            d_new = float(np.linalg.norm(pos[i] - newest.T_world_cam[:3, 3]))
+            s = sum(
+                1.0 / (float(np.linalg.norm(pos[i] - pos[j])) + 1e-5)
+                for j in range(len(self.window) - 1) if j != i
+            )
+            score = math.sqrt(d_new) * s
+            if score > best_score:
+                best, best_score = kf, score
+        return best
+
+    def optimize(self) -> None:
+        """Window optimisation: the seam where the bundle adjustment plugs in."""
+
+
+# --------------------------------------------------------------------------------------
+# the system
+# --------------------------------------------------------------------------------------
+
+
+class System:
+    """Monocular DSO-style VO with FlowNorm / FlowInit; see the module docstring."""
+
+    def __init__(
+        self,
+        cfg: Any,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        flow_source: Any = None,
+        sinks: Sink | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.K = np.asarray(K, np.float64)
+        self.width, self.height = int(width), int(height)
+        self.method = cfg.method
+        self.flow_source = flow_source
+        if self.method in ("flownorm", "flowinit") and flow_source is None:
+            raise ValueError(f"method {self.method!r} needs a flow source")
+        self.sink = sinks or Sink()
+        self.tracker = CoarseTracker(cfg.tracker)
+        self.mapper = Mapper(cfg.mapping, self.K, self.width, self.height, cfg.seed)
+        self.shells: list[FrameShell] = []
+        self.keyframes_all: list[KeyframeRecord] = []
+        self.losses = 0
+        self.init_failures = 0
+        self._reset_state(anchor=np.eye(4))
+
+    # ---------------------------------------------------------------- state
+    def _reset_state(self, anchor: np.ndarray) -> None:
+        self.initialized = False
+        self.initializer: Initializer | None = None
+        self._init_first: tuple[int, float, Pyramid, float | None] | None = None
+        self._anchor = anchor
+        self.mapper.window = []
+        self._last: FrameShell | None = None
+        self._prelast: FrameShell | None = None
+        self._last_rmse = 100.0  # DSO's lastCoarseRMSE start
+        self._frames_since_kf = 0
+
+    @property
+    def reference(self) -> Keyframe:
+        return self.mapper.window[-1]
+
+    # ---------------------------------------------------------------- frame loop
+    def process(self, index: int, timestamp: float, image: np.ndarray,
+                exposure: float | None = None, flow: FlowField | None = None) -> FrameResult:
+        """Process one frame; ``flow`` overrides the configured source (oracle runs)."""
+        t0 = time.perf_counter()
+        pyr = Pyramid(np.ascontiguousarray(image, np.float32), self.K)
+        timings = {"pyramid": (time.perf_counter() - t0) * 1e3}
+        if not self.initialized:
+            result = self._initialize(index, timestamp, image, pyr, exposure, timings)
+        else:
+            result = self._track(index, timestamp, image, pyr, exposure, flow, timings)
+        result.timings_ms["frame"] = (time.perf_counter() - t0) * 1e3
+        self.sink.on_frame(result)
+        return result
+
+    def _initialize(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
+                    exposure: float | None, timings: dict[str, float]) -> FrameResult:
+        t0 = time.perf_counter()
+        if self.initializer is None:
+            self.initializer = Initializer(self.cfg.initializer, self.K, self.width, self.height)
+            self.initializer.set_first(image, pyr)
+            self._init_first = (index, timestamp, pyr, exposure)
+            timings["init"] = (time.perf_counter() - t0) * 1e3
+            # the first frame of a (re)initialisation sits at the anchor pose
+            return FrameResult(index, timestamp, self._anchor.copy(), "init", timings_ms=timings)
+        flow = None
+        if self.cfg.initializer.method == "flow" and self.flow_source is not None:
+            flow = self.flow_source.predict(self.initializer.first_image, image)
+        res = self.initializer.add_frame(image, pyr, flow)
+        timings["init"] = (time.perf_counter() - t0) * 1e3
+        if res is None:
+            return FrameResult(index, timestamp, None, "init", timings_ms=timings)
+        if not res.success:
+            self.init_failures += 1
+            self.sink.on_reset(index, f"initialisation failed: {res.reason}")
+            self._init_first = (index, timestamp, pyr, exposure)
+            return FrameResult(index, timestamp, self._anchor.copy(), "init",
+                               timings_ms=timings, extra={"init_failure": res.reason})
+        assert self._init_first is not None
+        i0, t0s, pyr0, exp0 = self._init_first
+        T_w_first = self._anchor.copy()
+        T_w_second = T_w_first @ np.linalg.inv(res.T_second_first)
+        aff0 = np.zeros(2)
+        alpha = math.log(exposure / exp0) if exposure and exp0 else 0.0
+        aff1 = np.array([alpha, 0.0])
+        kf0 = Keyframe(i0, t0s, pyr0, T_w_first, aff0, self.mapper.new_immature(pyr0))
+        pts = res.points
+        kf0.active.append(pts[:, 0], pts[:, 1], pts[:, 2])
+        kf0.immature = kf0.immature.subset(np.zeros(len(kf0.immature), bool))
+        self._insert_keyframe(kf0)
+        kf1 = Keyframe(index, timestamp, pyr, T_w_second, aff1, self.mapper.new_immature(pyr))
+        self._insert_keyframe(kf1)
+        self.initialized = True
+        self._last = FrameShell(index, timestamp, T_w_second, aff1, exposure)
+        self._prelast = FrameShell(i0, t0s, T_w_first, aff0, exp0)
+        self.shells.append(self._last)
+        self._set_tracking_reference()
+        log.info("initialised on frames %d-%d (%s, rmse %.2f)", i0, index, res.method, res.rmse)
+        return FrameResult(index, timestamp, T_w_second, "keyframe", rmse=res.rmse,
+                           timings_ms=timings, extra={"initialized": True})
+
+    def _insert_keyframe(self, kf: Keyframe) -> None:
+        gone = self.mapper.add_keyframe(kf)
+        for g in gone:
+            log.debug("keyframe %d left the window", g.frame_index)
+        self.keyframes_all.append(KeyframeRecord(kf.frame_index, kf.timestamp,
+                                                 kf.T_world_cam.copy()))
+        self.sink.on_keyframes(self.keyframes_all)
+
+    def _set_tracking_reference(self) -> None:
+        ref = self.reference
+        u, v, d = self.mapper.project_active_into(ref)
+        self.tracker.set_reference(ref.pyramid, u, v, d)
+        self._frames_since_kf = 0
+
+    def _track(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
+               exposure: float | None, flow: FlowField | None,
+               timings: dict[str, float]) -> FrameResult:
+        ref = self.reference
+        assert self._last is not None
+        T_ref_world = np.linalg.inv(ref.T_world_cam)
+        T_last_ref = np.linalg.inv(self._last.T_world_cam) @ ref.T_world_cam
+        T_prelast_last = None
+        if self._prelast is not None:
+            T_prelast_last = np.linalg.inv(self._prelast.T_world_cam) @ self._last.T_world_cam
+        tries = trial_poses(T_last_ref, T_prelast_last, self.cfg.tracking.rotation_tries)
+        alpha0, beta0 = relative_affine(ref.affine, self._last.affine)
+        if exposure and self._last.exposure:
+            alpha0 += math.log(exposure / self._last.exposure)
+        aff0 = (alpha0, beta0)
+
+        t0 = time.perf_counter()
+        if flow is None and self.method in ("flownorm", "flowinit"):
+            flow = self.flow_source.predict(ref.pyramid.images[0], image)
+        timings["flow"] = (time.perf_counter() - t0) * 1e3
+        use_flow = flow if self.method == "flownorm" else None
+        if self.method == "flowinit" and flow is not None:
+            from flownorm_vo.flownorm import flowinit_from_field
+
+            pts = self.tracker.points[0]
+            fi = flowinit_from_field(flow, pts[:, :2], pts[:, 2], self.K,
+                                     (self.width, self.height), T_init=tries[0])
+            if fi.success:
+                tries.insert(1, fi.T_target_host)
+
+        t0 = time.perf_counter()
+        res: TrackResult = self.tracker.track(pyr, [(T, aff0) for T in tries], flow=use_flow,
+                                              reference_rmse=self._last_rmse)
+        timings["track"] = (time.perf_counter() - t0) * 1e3
+        lost = (not res.success) or (not math.isfinite(res.rmse[0])) or not all(
+            math.isfinite(x) for x in (res.flow_t, res.flow_rt)
+        )
+        if lost:
+            return self._lose(index, timestamp, image, pyr, exposure, timings)
+
+        T_world_cam = ref.T_world_cam @ np.linalg.inv(res.T_target_host)
+        affine = compose_affine(ref.affine, float(res.affine[0]), float(res.affine[1]))
+        shell = FrameShell(index, timestamp, T_world_cam, affine, exposure)
+        self.shells.append(shell)
+        self._prelast, self._last = self._last, shell
+        self._last_rmse = float(res.achieved_rmse[0])
+        self._frames_since_kf += 1
+        if not math.isfinite(ref.first_rmse):
+            ref.first_rmse = float(res.rmse[0])
+
+        is_kf, why = needs_keyframe(
+            self.cfg.keyframes, self.width, self.height, res.flow_t, res.flow_r, res.flow_rt,
+            float(res.affine[0]) - (math.log(exposure / ref_exp(ref, self.shells))
+                                    if exposure and ref_exp(ref, self.shells) else 0.0),
+            float(res.rmse[0]), ref.first_rmse, self._frames_since_kf,
+        )
+        t0 = time.perf_counter()
+        self.mapper.trace_all(pyr, T_world_cam, affine)
+        if is_kf:
+            kf = Keyframe(index, timestamp, pyr, T_world_cam, affine,
+                          self.mapper.new_immature(pyr))
+            self._insert_keyframe(kf)
+            self.mapper.activate(kf)
+            self.mapper.optimize()
+            self._set_tracking_reference()
+            self._last_rmse = 100.0
+        timings["mapping"] = (time.perf_counter() - t0) * 1e3
+        _ = T_ref_world
+        return FrameResult(
+            index, timestamp, T_world_cam, "keyframe" if is_kf else "tracked",
+            rmse=float(res.rmse[0]), inlier_ratio=float(res.inlier_fraction),
+            timings_ms=timings, flow_used=bool(res.flownorm_used),
+            extra={"keyframe_reason": why, "trial": res.trial_index,
+                   "trials_run": res.trials_run, "image": image},
+        )
+
+    def _lose(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
+              exposure: float | None, timings: dict[str, float]) -> FrameResult:
+        """Tracking lost: report it, drop the window, restart initialisation here."""
+        self.losses += 1
+        anchor = self._last.T_world_cam.copy() if self._last is not None else np.eye(4)
+        for kf in self.mapper.window:
+            self.mapper.map_points.append(self.mapper._world(kf))
+        self.sink.on_reset(index, "tracking lost")
+        log.warning("frame %d: tracking lost; re-initialising", index)
+        self._reset_state(anchor)
+        self._initialize(index, timestamp, image, pyr, exposure, timings)
+        return FrameResult(index, timestamp, None, "lost", timings_ms=timings)
+
+    def finish(self, status: str = "finished", error: str | None = None) -> dict[str, Any]:
+        """Final outputs (keyframes, map) to the sinks; returns the run's counters."""
+        self.sink.on_keyframes(self.keyframes_all, self.mapper.world_points(), final=True)
+        self.sink.close(status, error)
+        return {
+            "frames_tracked": len(self.shells),
+            "keyframes": len(self.keyframes_all),
+            "losses": self.losses,
+            "init_failures": self.init_failures,
+        }
+
+
+def ref_exp(ref: Keyframe, shells: list[FrameShell]) -> float | None:
+    """Exposure of a keyframe's frame (None when unknown)."""
+    for s in reversed(shells):
+        if s.frame_index == ref.frame_index:
+            return s.exposure
+    return None
