@@ -39,8 +39,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _print_summary(summary: dict[str, Any], out_dir: str | Path) -> None:
     keys = ("status", "frames", "frames_tracked", "keyframes", "losses", "fps")
-    parts = [f"{k}={summary[k]:.1f}" if isinstance(summary.get(k), float) else f"{k}={summary.get(k)}"
-             for k in keys if k in summary]
+    parts = [
+        f"{k}={summary[k]:.1f}" if isinstance(summary[k], float) else f"{k}={summary[k]}"
+        for k in keys
+        if k in summary
+    ]
     print("  ".join(parts))
     metrics = summary.get("metrics") or {}
     if "ate_rmse" in metrics:
