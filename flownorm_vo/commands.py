@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from flownorm_vo.config import Config, config_reference, dump_config, load_config, to_dict
+from flownorm_vo.config import Config, config_reference, load_config, to_dict
 from flownorm_vo.errors import InputError
 
 
@@ -170,7 +170,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
     cfg = _load(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out / "config.yaml")
     summary = run_demo(out, cfg, preset=args.preset, frames=args.frames, seed=args.seed)
     for k, v in summary.items():
         text = f"{v:.6g}" if isinstance(v, float) else str(v)
