@@ -118,6 +118,9 @@ class MappingConfig:
     max_keyframes: int = option(7, "keyframes in the window (DSO maxFrames)", low=2)
     immature_density: int = option(1500, "immature points selected per new keyframe", low=10)
     point_density: int = option(2000, "active points wanted in the window", low=10)
+    bundle_adjustment: bool = option(
+        True, "windowed photometric bundle adjustment on every new keyframe"
+    )
 
 
 @dataclass

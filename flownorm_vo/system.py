@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from flownorm_vo.flow.base import FlowField
+from flownorm_vo.frontend.activation import distance_map, spacing_select
 from flownorm_vo.frontend.immature import (
     ImmaturePoints,
     activation_candidates,
@@ -276,8 +277,6 @@ class Mapper:
 
     def activate(self, newest: Keyframe) -> int:
         """Activate converged immature points, keeping DSO-like spacing in the newest KF."""
-        import cv2
-
         cfg = self.cfg
         n_have = self.n_active()
         ratio = n_have / max(cfg.point_density, 1)
@@ -299,18 +298,18 @@ class Mapper:
             self.min_act_dist += 0.1
         self.min_act_dist = float(np.clip(self.min_act_dist, 0.0, 4.0))
 
-        # occupancy of the existing active points at half resolution (CoarseDistanceMap)
+        # distance to the existing active points at half resolution (CoarseDistanceMap)
         w1, h1 = self.width // 2, self.height // 2
-        occ = np.full((h1, w1), 255, np.uint8)
+        occ = np.zeros((h1, w1), bool)
         u, v, _ = self.project_active_into(newest)
         iu = np.clip((u * 0.5).astype(int), 0, w1 - 1)
-        iv = np.clip((v * 0.5).astype(int), 0, h1 - 1)
-        occ[iv, iu] = 0
+        occ[np.clip((v * 0.5).astype(int), 0, h1 - 1), iu] = True
+        dist = distance_map(occ)
         T_new_world = np.linalg.inv(newest.T_world_cam)
         activated = 0
         for kf in self.window:
             imm = kf.immature
-            if len(imm) == 0:
+            if kf is newest or len(imm) == 0:  # the newest keyframe's points are untraced
                 continue
             cand = activation_candidates(imm)
             if cand.size:
@@ -323,24 +322,10 @@ class Mapper:
                     np.isfinite(pu) & np.isfinite(pv) & (pd > 0)
                     & (pu >= 0) & (pv >= 0) & (pu < self.width - 1) & (pv < self.height - 1)
                 )
-                dist = cv2.distanceTransform(occ, cv2.DIST_L2, 3) if (occ == 0).any() else None
-                take = np.zeros(cand.size, bool)
-                for j in np.flatnonzero(inside):  # few hundred candidates per keyframe
-                    x, y = int(pu[j] * 0.5), int(pv[j] * 0.5)
-                    ptype = float(imm.point_type[cand[j]])
-                    if dist is not None and dist[y, x] < self.min_act_dist * ptype:
-                        continue
-                    take[j] = True
-                    if occ[y, x] != 0:
-                        occ[y, x] = 0
-                        if dist is not None:
-                            # points activated in this pass count for the spacing too
-                            y0, y1 = max(0, y - 4), min(h1, y + 5)
-                            x0, x1 = max(0, x - 4), min(w1, x + 5)
-                            yy, xx = np.mgrid[y0:y1, x0:x1]
-                            np.minimum(dist[y0:y1, x0:x1],
-                                       np.hypot(yy - y, xx - x).astype(np.float32),
-                                       out=dist[y0:y1, x0:x1])
+                xs = np.where(inside, pu * 0.5, -1).astype(np.int64)
+                ys = np.where(inside, pv * 0.5, -1).astype(np.int64)
+                take = spacing_select(dist, xs, ys, imm.point_type[cand].astype(np.float64),
+                                      self.min_act_dist)
                 sel = cand[take]
                 kf.active.append(imm.u[sel], imm.v[sel], d_est[take])
                 activated += int(sel.size)
@@ -351,6 +336,29 @@ class Mapper:
             keep &= ~removal_mask(imm)
             kf.immature = imm.subset(keep)
         return activated
+
+    def prune_out_of_view(self, newest: Keyframe, margin: float = 2.0) -> int:
+        """Move active points that leave the newest keyframe's view into the map.
+
+        DSO marginalises such points (``flagPointsForRemoval``); keeping them would count
+        against the point density and starve the tracker of visible points.
+        """
+        T_new_world = np.linalg.inv(newest.T_world_cam)
+        removed = 0
+        for kf in self.window:
+            a = kf.active
+            if kf is newest or len(a) == 0:
+                continue
+            u, v, d = self._transfer(a.u, a.v, a.idepth, T_new_world @ kf.T_world_cam)
+            keep = (np.isfinite(u) & np.isfinite(v) & (d > 0) & (u >= margin) & (v >= margin)
+                    & (u < self.width - 1 - margin) & (v < self.height - 1 - margin))
+            if keep.all():
+                continue
+            gone = ~keep
+            self.map_points.append(self._world(kf)[gone])
+            kf.active = ActivePoints(a.u[keep], a.v[keep], a.idepth[keep])
+            removed += int(gone.sum())
+        return removed
 
     def add_keyframe(self, kf: Keyframe) -> list[Keyframe]:
         """Insert a keyframe; return the keyframes that left the window."""
@@ -380,7 +388,14 @@ class Mapper:
         return best
 
     def optimize(self) -> None:
-        """Window optimisation: the seam where the bundle adjustment plugs in."""
+        """Window optimisation: photometric bundle adjustment (:mod:`flownorm_vo.backend`)."""
+        if not getattr(self.cfg, "bundle_adjustment", True):
+            return
+        if getattr(self, "_ba", None) is None:
+            from flownorm_vo.backend.optimizer import WindowBA
+
+            self._ba = WindowBA(self.cfg, self.K)
+        self._ba.optimize(self.window)
 
 
 # --------------------------------------------------------------------------------------
@@ -569,6 +584,7 @@ class System:
             kf = Keyframe(index, timestamp, pyr, T_world_cam, affine,
                           self.mapper.new_immature(pyr))
             self._insert_keyframe(kf)
+            self.mapper.prune_out_of_view(kf)
             self.mapper.activate(kf)
             self.mapper.optimize()
             self._set_tracking_reference()
