@@ -26,6 +26,14 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_viewer_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--rerun",
+        metavar="SPEC",
+        help="live view in rerun: spawn | save:FILE.rrd | connect[:URL] | serve[:PORT]",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every command (standard library only)."""
     parser = argparse.ArgumentParser(
@@ -42,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="number of frames to render")
     p.add_argument("--seed", type=int, default=0, help="scene and trajectory seed")
     p.add_argument("--preset", default="handheld_room", help="renderer preset")
+    _add_viewer_arg(p)
     _add_config_args(p)
 
     p = sub.add_parser("run", help="run the VO on a dataset folder")
@@ -54,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--end", type=int, help="stop before this frame index")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_viewer_arg(p)
     _add_config_args(p)
 
     p = sub.add_parser("synth", help="render a synthetic sequence in the TUM-MonoVO layout")

@@ -32,9 +32,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     from flownorm_vo.run import run_sequence
 
     cfg = _load(args)
-    summary = run_sequence(args.path, cfg, cfg.output.out_dir, progress=not args.no_progress)
+    summary = run_sequence(args.path, cfg, cfg.output.out_dir, progress=not args.no_progress,
+                           extra_sinks=_viewer_sinks(args))
     _print_summary(summary, cfg.output.out_dir)
     return 0
+
+
+def _viewer_sinks(args: argparse.Namespace) -> list[Any]:
+    """The rerun sink ``--rerun SPEC`` asks for (none without the flag)."""
+    spec = getattr(args, "rerun", None)
+    if not spec:
+        return []
+    from flownorm_vo.output.viewer import RerunSink, parse_viewer_spec
+
+    mode, target = parse_viewer_spec(spec)
+    return [RerunSink(mode, target)]
 
 
 def _print_summary(summary: dict[str, Any], out_dir: str | Path) -> None:
@@ -170,7 +182,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     cfg = _load(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary = run_demo(out, cfg, preset=args.preset, frames=args.frames, seed=args.seed)
+    summary = run_demo(out, cfg, preset=args.preset, frames=args.frames, seed=args.seed,
+                       extra_sinks=_viewer_sinks(args))
     for k, v in summary.items():
         text = f"{v:.6g}" if isinstance(v, float) else str(v)
         print(f"{k}: {text}")

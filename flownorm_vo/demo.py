@@ -15,6 +15,7 @@ def run_demo(
     frames: int | None = None,
     seed: int = 0,
     progress: bool = True,
+    extra_sinks: list[Any] | None = None,
 ) -> dict[str, Any]:
     """Render ``preset`` into ``out/sequence`` (reused when already there), run into
     ``out/run`` and return the headline numbers."""
@@ -25,7 +26,7 @@ def run_demo(
     marker = seq / "info.json"
     if not marker.is_file():
         render_sequence(load_preset(preset), seq, frames=frames, seed=seed)
-    summary = run_sequence(seq, cfg, out / "run", progress=progress)
+    summary = run_sequence(seq, cfg, out / "run", progress=progress, extra_sinks=extra_sinks)
     metrics = summary.get("metrics", {})
     return {
         "sequence": str(seq),

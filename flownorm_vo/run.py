@@ -106,6 +106,7 @@ def run_sequence(
     system = System(cfg, ds.K, ds.width, ds.height,
                     flow_source=flow_source or (_OracleShim(oracle) if oracle else None),
                     sinks=group)
+    system.visuals = any(type(sk).__name__ == "RerunSink" for sk in sinks)
     group.on_start({
         "dataset": str(path), "layout": ds.layout, "frames_total": len(ds),
         "width": ds.width, "height": ds.height, "K": np.asarray(ds.K).tolist(),

@@ -231,13 +231,21 @@ class Mapper:
     def _transfer(
         self, u: np.ndarray, v: np.ndarray, idepth: np.ndarray, T_target_host: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        rays = self.Kinv @ np.stack([u, v, np.ones_like(u)])
+        return self._transfer_with(self.Kinv, self.K, u, v, idepth, T_target_host)
+
+    @staticmethod
+    def _transfer_with(
+        Kinv: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, idepth: np.ndarray,
+        T_target_host: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Host pixels with inverse depth → target pixels and inverse depth (−1 behind)."""
+        rays = Kinv @ np.stack([u, v, np.ones_like(u)])
         R, t = T_target_host[:3, :3], T_target_host[:3, 3:4]
         p = R @ rays + t * idepth[None, :]  # homogeneous point scaled by idepth
         with np.errstate(divide="ignore", invalid="ignore"):
             z = p[2]
-            uu = self.K[0, 0] * p[0] / z + self.K[0, 2]
-            vv = self.K[1, 1] * p[1] / z + self.K[1, 2]
+            uu = K[0, 0] * p[0] / z + K[0, 2]
+            vv = K[1, 1] * p[1] / z + K[1, 2]
             d = idepth / z
         return uu, vv, np.where(z > 0, d, -1.0)
 
@@ -429,6 +437,7 @@ class System:
         self.keyframes_all: list[KeyframeRecord] = []
         self.losses = 0
         self.init_failures = 0
+        self.visuals = False  # per-frame points/residuals/flow for a viewer (costs ~1 ms)
         self._reset_state(anchor=np.eye(4))
 
     # ---------------------------------------------------------------- state
@@ -527,7 +536,6 @@ class System:
                timings: dict[str, float]) -> FrameResult:
         ref = self.reference
         assert self._last is not None
-        T_ref_world = np.linalg.inv(ref.T_world_cam)
         T_last_ref = np.linalg.inv(self._last.T_world_cam) @ ref.T_world_cam
         T_prelast_last = None
         if self._prelast is not None:
@@ -590,14 +598,53 @@ class System:
             self._set_tracking_reference()
             self._last_rmse = 100.0
         timings["mapping"] = (time.perf_counter() - t0) * 1e3
-        _ = T_ref_world
+        extra: dict[str, Any] = {"keyframe_reason": why, "trial": res.trial_index,
+                                 "trials_run": res.trials_run}
+        if self.visuals:
+            extra.update(self._visuals(res, pyr, ref, flow, use_flow is not None))
         return FrameResult(
             index, timestamp, T_world_cam, "keyframe" if is_kf else "tracked",
             rmse=float(res.rmse[0]), inlier_ratio=float(res.inlier_fraction),
-            timings_ms=timings, flow_used=bool(res.flownorm_used),
-            extra={"keyframe_reason": why, "trial": res.trial_index,
-                   "trials_run": res.trials_run, "image": image},
+            timings_ms=timings, flow_used=bool(res.flownorm_used), extra=extra,
         )
+
+    def _visuals(self, res: TrackResult, pyr: Pyramid, ref: Keyframe,
+                 flow: FlowField | None, flownorm: bool) -> dict[str, Any]:
+        """Tracked points, their residuals and FlowNorm factors for the viewer (level 0 / the
+        coarsest FlowNorm level), evaluated at the final pose."""
+        from flownorm_vo.kernels.flownorm import flownorm_factors
+        from flownorm_vo.kernels.image import sample_bilinear3
+
+        out: dict[str, Any] = {"image": pyr.images[0]}
+        a, b = math.exp(float(res.affine[0])), float(res.affine[1])
+        for lvl in (0, pyr.n_levels - 1):
+            pts = self.tracker.points[lvl]
+            if len(pts) == 0:
+                continue
+            Kl = pyr.K[lvl]
+            pu, pv, _ = Mapper._transfer_with(np.linalg.inv(Kl), Kl, pts[:, 0], pts[:, 1],
+                                              pts[:, 2], res.T_target_host)
+            ok = np.isfinite(pu) & np.isfinite(pv)
+            pu, pv, pts = pu[ok], pv[ok], pts[ok]
+            hit = sample_bilinear3(pyr.img3[lvl], pu, pv)
+            e = hit[:, 0] - (a * pts[:, 3] + b)
+            good = np.isfinite(e)
+            if lvl == 0:
+                out["points_uv"] = np.stack([pu[good], pv[good]], axis=1)
+                out["residuals"] = np.abs(e[good])
+            elif flownorm and flow is not None:
+                size = (self.width, self.height)
+                fu, fv = flow.positions_at_level(pts[good, 0].copy(), pts[good, 1].copy(), lvl,
+                                                 size)
+                out["flownorm_factors"] = flownorm_factors(
+                    e[good], hit[good, 1], hit[good, 2], pu[good], pv[good],
+                    np.asarray(fu, np.float64), np.asarray(fv, np.float64),
+                    float(flow.sigma_at_level(lvl, size)))
+                out["flownorm_uv"] = np.stack([pu[good], pv[good]], axis=1)
+                out["flownorm_level"] = lvl
+        if flow is not None:
+            out["flow"] = flow.flow
+        return out
 
     def _lose(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
               exposure: float | None, timings: dict[str, float]) -> FrameResult:
