@@ -109,6 +109,11 @@ class TrackingConfig:
     rotation_tries: int = option(
         26, "DSO's small rotation perturbations added to the trial ladder", low=0, high=26
     )
+    lost_rmse: float = option(
+        15.0, "a track whose level-0 RMSE exceeds this and lost_rmse_factor × the last "
+        "frame's RMSE is a loss (DSO only checks finiteness)", low=0.0,
+    )
+    lost_rmse_factor: float = option(3.0, "see lost_rmse", low=1.0)
 
 
 @dataclass
@@ -121,6 +126,12 @@ class MappingConfig:
     bundle_adjustment: bool = option(
         True, "windowed photometric bundle adjustment on every new keyframe"
     )
+    ba_iterations: int = option(6, "LM iterations of the window BA per keyframe", low=1)
+    ba_huber: float = option(9.0, "Huber threshold of the BA residuals (intensity)", low=0.0)
+    ba_affine_prior_a: float = option(1e8, "prior weight pulling each keyframe's A", low=0.0)
+    ba_affine_prior_b: float = option(1e5, "prior weight pulling each keyframe's B", low=0.0)
+    ba_min_good: int = option(1, "fewest good residuals a point needs to stay", low=0)
+    ba_lambda: float = option(1e-2, "starting LM damping of the BA", low=0.0)
 
 
 @dataclass

@@ -450,6 +450,7 @@ class System:
         self._last: FrameShell | None = None
         self._prelast: FrameShell | None = None
         self._last_rmse = 100.0  # DSO's lastCoarseRMSE start
+        self._good_rmse = math.inf  # level-0 RMSE of the last tracked frame (loss test)
         self._frames_since_kf = 0
 
     @property
@@ -564,9 +565,13 @@ class System:
         res: TrackResult = self.tracker.track(pyr, [(T, aff0) for T in tries], flow=use_flow,
                                               reference_rmse=self._last_rmse)
         timings["track"] = (time.perf_counter() - t0) * 1e3
+        tc = self.cfg.tracking
         lost = (not res.success) or (not math.isfinite(res.rmse[0])) or not all(
             math.isfinite(x) for x in (res.flow_t, res.flow_rt)
         )
+        # a black, corrupted or unrelated frame "converges" to a huge residual: a loss too
+        if not lost and res.rmse[0] > max(tc.lost_rmse, tc.lost_rmse_factor * self._good_rmse):
+            lost = True
         if lost:
             return self._lose(index, timestamp, image, pyr, exposure, timings)
 
@@ -576,6 +581,7 @@ class System:
         self.shells.append(shell)
         self._prelast, self._last = self._last, shell
         self._last_rmse = float(res.achieved_rmse[0])
+        self._good_rmse = float(res.rmse[0])
         self._frames_since_kf += 1
         if not math.isfinite(ref.first_rmse):
             ref.first_rmse = float(res.rmse[0])

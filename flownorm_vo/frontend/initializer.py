@@ -84,9 +84,9 @@ class InitializerConfig:
     method: str = "flow"
     n_levels: int | None = None
     huber: float = 9.0
-    max_frames: int = 40
+    max_frames: int = 20
     max_rmse: float = 12.0
-    optimize_affine: bool = False
+    optimize_affine: bool = True
     seed: int = 0
     densities: tuple[float, ...] = (0.03, 0.05, 0.15, 0.5, 1.0)
     min_gradient: float = 3.0
@@ -339,6 +339,10 @@ class _FlowMethod:
         cands = [g for g in cands if g.inliers.sum() >= cfg.min_inliers
                  and g.inliers.sum() >= cfg.min_inlier_fraction * n_match]
         if not cands:
+            # noisy flow on a small baseline often fits no motion well yet: keep the first
+            # frame and wait for more motion; give up (and re-seed) only after max_frames
+            if fid < cfg.max_frames:
+                return None
             return _failure("flow", REASON_INLIERS, fid, n_inliers=0, matched=n_match)
         if _ambiguous(cands, cfg):
             # two different motions explain the matches about equally well (near-planar

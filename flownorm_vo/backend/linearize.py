@@ -1,0 +1,220 @@
+"""Numba kernels of the window BA: 8-pattern photometric residuals and their Jacobians.
+
+Model (DSO ``PointFrameResidual``, our parameterisation). A point p hosted in keyframe h
+with level-0 host pixel (u, v) and inverse depth ρ is observed in every other window
+keyframe t through the 8 pattern pixels (u_k, v_k) = (u, v) + PATTERN[k]:
+
+    T_th   = T_cw[t] · T_cw[h]⁻¹                  (T_cw = T_cam_world = T_world_cam⁻¹)
+    q_k    = R_th K⁻¹ (u_k, v_k, 1)ᵀ + t_th ρ,   p'_k = (f_x q_x/q_z + c_x, f_y q_y/q_z + c_y)
+    r_k    = I_t(p'_k) − exp(A_t − A_h)·(c_k − B_h) − B_t    c_k: host intensity of pixel k
+    w_k    = ½ (w_host,k + w_target,k),  w = sqrt(c / (c + |∇I|²))   (DSO's gradient weight)
+    W_k    = w_k² · hw_k,  hw_k = min(1, huber/|r_k|);  E_k = w_k² hw_k r_k² (2 − hw_k)
+
+Frame parameters are 8 per keyframe: a left increment δ = (v, ω) on ``T_cw``
+(``T_cw ← exp(δ)·T_cw``) and increments of the absolute affine (A, B). A (point, target)
+pair is linearised in *relative* parameters x_rel = (δ_rel (6), a, b):
+
+    ∂r/∂δ_t = J_pose(p'),  ∂r/∂A_t = −exp(α)(c_k − B_h),  ∂r/∂B_t = −1
+    ∂r/∂x_h = J_rel · M_th,  M_th = blockdiag(−Ad(T_th), −1, −exp(α))   α = A_t − A_h
+
+(``T_th ← T_th·exp(−δ_h) = exp(−Ad(T_th) δ_h)·T_th``), so per pair only the 8×8 block
+``Σ J_relᵀ W J_rel`` is accumulated and mapped to host/target blocks once per pair.
+
+Pair states (``PAIR_*``): a pair whose pattern leaves the image or lands behind the camera
+is OOB; a pair whose energy ``Σ_k E_k`` exceeds ``max(th_h, th_t)`` (DSO frameEnergyTH) or
+whose ``Σ W_k |∇I_k|²`` is below 2 is an OUTLIER: it is left out of the normal equations
+and counted at the threshold energy. OOB pairs are counted at the threshold too, so a
+step cannot lower the energy by pushing points out of view.
+
+Convention:
+    level-0 intrinsics ``cam = (fx, fy, cx, cy)``; images ``img3[f]`` = (H, W, 3) float32
+    [I, dx, dy] of keyframe slot f; poses ``T_cw`` (F, 4, 4) float64 world→camera;
+    ``aff`` (F, 2) float64 absolute (A, B) with I_frame ≈ exp(A)·I_first + B.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from flownorm_vo.frontend.pattern import GRADIENT_WEIGHT_C, PATTERN
+from flownorm_vo.geometry.lie import se3_adjoint, se3_inverse
+from flownorm_vo.kernels.image import bilinear3
+from flownorm_vo.kernels.photometric import huber_energy, huber_weight, pose_jacobian
+
+PAIR_NONE = 0  # t == h (no residual)
+PAIR_OOB = 1
+PAIR_OUTLIER = 2
+PAIR_IN = 3
+
+NPAT = 8
+NF = 8  # frame parameters: (v, ω, A, B)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def relative_pieces(T_cw: np.ndarray, aff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per ordered pair (h, t): ``T_th`` (F, F, 4, 4) and host maps ``M_th`` (F, F, 8, 8).
+
+    ``M_th`` maps the relative 8-vector Jacobian to the host's absolute parameters
+    (see the module docstring); the diagonal pairs hold identity / zeros.
+    """
+    F = T_cw.shape[0]
+    T_rel = np.zeros((F, F, 4, 4))
+    M = np.zeros((F, F, NF, NF))
+    for h in range(F):
+        T_hc = se3_inverse(T_cw[h])
+        for t in range(F):
+            T = T_cw[t] @ T_hc
+            T_rel[h, t] = T
+            if t == h:
+                continue
+            Ad = se3_adjoint(T)
+            for i in range(6):
+                for j in range(6):
+                    M[h, t, i, j] = -Ad[i, j]
+            M[h, t, 6, 6] = -1.0
+            M[h, t, 7, 7] = -math.exp(aff[t, 0] - aff[h, 0])
+    return T_rel, M
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def linearize_window(
+    pu: np.ndarray,
+    pv: np.ndarray,
+    idepth: np.ndarray,
+    host: np.ndarray,
+    color: np.ndarray,
+    weight: np.ndarray,
+    img3: np.ndarray,
+    T_cw: np.ndarray,
+    aff: np.ndarray,
+    energy_th: np.ndarray,
+    cam: np.ndarray,
+    huber: float,
+    with_jacobians: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals of all (point, target) pairs of the window, optionally linearised.
+
+    pu, pv, idepth: (N,) float64 host pixels and inverse depths; host: (N,) int64 slot;
+    color, weight: (N, 8) float64 host pattern intensities and gradient weights; img3:
+    (F, H, W, 3) float32; T_cw (F, 4, 4); aff (F, 2); energy_th (F,) per-frame thresholds.
+
+    Returns ``(state (N, F) int8, energy (N, F), H_rel (F, F, 8, 8), b_rel (F, F, 8),
+    H_dd (N,), b_d (N,), H_fd (N, F, 8))``: per-pair state and counted energy; per ordered
+    pair (h, t) ``Σ J_relᵀ W J_rel`` and ``Σ J_relᵀ W r``; per point ``Σ W j_ρ²``,
+    ``Σ W j_ρ r``; per pair ``Σ J_relᵀ W j_ρ`` — only for IN pairs and only when
+    ``with_jacobians`` (else zeros).
+    """
+    n = pu.shape[0]
+    F = T_cw.shape[0]
+    hgt = img3.shape[1]
+    wid = img3.shape[2]
+    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+    state = np.zeros((n, F), np.int8)
+    energy = np.zeros((n, F))
+    H_rel = np.zeros((F, F, NF, NF))
+    b_rel = np.zeros((F, F, NF))
+    H_dd = np.zeros(n)
+    b_d = np.zeros(n)
+    H_fd = np.zeros((n, F, NF))
+    T_rel, _ = relative_pieces(T_cw, aff)
+    RKi = np.empty((3, 3))
+    tt = np.empty(3)
+    rk = np.empty(NPAT)
+    Wk = np.empty(NPAT)
+    Jk = np.empty((NPAT, NF))
+    jd = np.empty(NPAT)
+    J = np.empty(NF)
+    for p in range(n):
+        h = host[p]
+        rho = idepth[p]
+        for t in range(F):
+            if t == h:
+                continue
+            T = T_rel[h, t]
+            for i in range(3):
+                RKi[i, 0] = T[i, 0] / fx
+                RKi[i, 1] = T[i, 1] / fy
+                RKi[i, 2] = T[i, 2] - T[i, 0] * cx / fx - T[i, 1] * cy / fy
+                tt[i] = T[i, 3]
+            ea = math.exp(aff[t, 0] - aff[h, 0])
+            bh = aff[h, 1]
+            bt = aff[t, 1]
+            th = max(energy_th[h], energy_th[t])
+            e_pair = 0.0
+            wgrad = 0.0
+            oob = False
+            for k in range(NPAT):
+                uk = pu[p] + PATTERN[k, 0]
+                vk = pv[p] + PATTERN[k, 1]
+                qx = RKi[0, 0] * uk + RKi[0, 1] * vk + RKi[0, 2] + tt[0] * rho
+                qy = RKi[1, 0] * uk + RKi[1, 1] * vk + RKi[1, 2] + tt[1] * rho
+                qz = RKi[2, 0] * uk + RKi[2, 1] * vk + RKi[2, 2] + tt[2] * rho
+                if not (qz > 0.0) or not (rho > 0.0):
+                    oob = True
+                    break
+                iz = 1.0 / qz
+                xn = qx * iz
+                yn = qy * iz
+                ku = fx * xn + cx
+                kv = fy * yn + cy
+                if not (ku > 2.0 and kv > 2.0 and ku < wid - 3 and kv < hgt - 3):
+                    oob = True
+                    break
+                c0, gx, gy = bilinear3(img3[t], ku, kv)
+                if not (math.isfinite(c0) and math.isfinite(gx) and math.isfinite(gy)):
+                    oob = True
+                    break
+                r = c0 - ea * (color[p, k] - bh) - bt
+                g2 = gx * gx + gy * gy
+                w = 0.5 * (weight[p, k] + math.sqrt(GRADIENT_WEIGHT_C / (GRADIENT_WEIGHT_C + g2)))
+                hw = huber_weight(r, huber)
+                e_pair += w * w * huber_energy(r, hw)
+                rk[k] = r
+                Wk[k] = w * w * hw
+                wgrad += Wk[k] * g2
+                if with_jacobians:
+                    j0, j1, j2, j3, j4, j5 = pose_jacobian(gx, gy, xn, yn, rho * iz, fx, fy)
+                    Jk[k, 0] = j0
+                    Jk[k, 1] = j1
+                    Jk[k, 2] = j2
+                    Jk[k, 3] = j3
+                    Jk[k, 4] = j4
+                    Jk[k, 5] = j5
+                    Jk[k, 6] = -ea * (color[p, k] - bh)
+                    Jk[k, 7] = -1.0
+                    jd[k] = (gx * fx * (tt[0] - xn * tt[2]) + gy * fy * (tt[1] - yn * tt[2])) * iz
+            if oob:
+                state[p, t] = PAIR_OOB
+                energy[p, t] = th
+                continue
+            if e_pair > th or wgrad < 2.0:
+                state[p, t] = PAIR_OUTLIER
+                energy[p, t] = th
+                continue
+            state[p, t] = PAIR_IN
+            energy[p, t] = e_pair
+            if not with_jacobians:
+                continue
+            for k in range(NPAT):
+                W = Wk[k]
+                r = rk[k]
+                for i in range(NF):
+                    J[i] = Jk[k, i]
+                for i in range(NF):
+                    wj = W * J[i]
+                    b_rel[h, t, i] += wj * r
+                    H_fd[p, t, i] += wj * jd[k]
+                    for j in range(i, NF):
+                        H_rel[h, t, i, j] += wj * J[j]
+                H_dd[p] += W * jd[k] * jd[k]
+                b_d[p] += W * jd[k] * r
+    if with_jacobians:
+        for h in range(F):
+            for t in range(F):
+                for i in range(NF):
+                    for j in range(i):
+                        H_rel[h, t, i, j] = H_rel[h, t, j, i]
+    return state, energy, H_rel, b_rel, H_dd, b_d, H_fd

@@ -1,0 +1,243 @@
+"""Levenberg–Marquardt over the window: poses, affine brightness and point inverse depths.
+
+One iteration: linearise at the current state, build ``H_FF``/``b_F`` from the per-pair
+blocks, add the affine priors and the gauge, damp (``diag·(1+λ)`` on frames, ``H_dd·(1+λ)``
+on points — DSO's ``solveSystemF``), eliminate the points (Schur complement), solve the
+8F×8F frame system, back-substitute the points, and evaluate the energy at the trial state.
+The step is accepted only if the total energy decreases (λ ×0.25), else λ ×10 and retry.
+
+Gauge (7 DoF + 2 brightness): the anchor keyframe (the oldest in the window) keeps its 8
+parameters fixed, which removes pose and brightness gauges; the remaining scale freedom
+(scaling the world about the anchor camera centre) is removed with a stiff prior on the
+step along its null vector ``n_f = (R_f c_anchor + t_f, 0, 0, 0, 0, 0)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from flownorm_vo.backend.linearize import NF, relative_pieces
+from flownorm_vo.backend.schur import accumulate_frames, back_substitute, schur_complement
+from flownorm_vo.backend.window import (
+    BASettings,
+    Linearization,
+    WindowProblem,
+    build_window,
+    frame_energy_threshold,
+    linearize,
+    outlier_points,
+    write_back,
+)
+from flownorm_vo.geometry.lie import se3_exp
+
+log = logging.getLogger(__name__)
+
+
+def scale_null_vector(T_cw: np.ndarray, anchor: int) -> np.ndarray:
+    """(8F,) frame-space direction of scaling the world about the anchor camera centre."""
+    F = T_cw.shape[0]
+    c_a = -T_cw[anchor, :3, :3].T @ T_cw[anchor, :3, 3]
+    n = np.zeros(NF * F)
+    for f in range(F):
+        n[NF * f:NF * f + 3] = T_cw[f, :3, :3] @ c_a + T_cw[f, :3, 3]
+    n[NF * anchor:NF * anchor + NF] = 0.0
+    norm = float(np.sqrt(np.dot(n, n))) if np.isfinite(n).all() else 0.0
+    return n / norm if norm > 0 else np.zeros_like(n)
+
+
+def frame_system(
+    prob: WindowProblem, lin: Linearization, affine_prior: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Undamped ``(H_FF, b_F)`` with the affine priors, and the host maps M (F, F, 8, 8)."""
+    _, M = relative_pieces(prob.T_cw, prob.aff)
+    H, b = accumulate_frames(lin.H_rel, lin.b_rel, M)
+    da = prob.aff - prob.aff_prior
+    for f in range(prob.n_frames):
+        H[NF * f + 6, NF * f + 6] += affine_prior[0]
+        H[NF * f + 7, NF * f + 7] += affine_prior[1]
+        b[NF * f + 6] += affine_prior[0] * da[f, 0]
+        b[NF * f + 7] += affine_prior[1] * da[f, 1]
+    return H, b, M
+
+
+def solve_step(
+    prob: WindowProblem,
+    lin: Linearization,
+    lam: float,
+    affine_prior: tuple[float, float],
+    scale_gauge: bool = True,
+    scale_weight: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Damped Gauss–Newton step ``(x_F (8F,), x_d (N,))`` via the point Schur complement.
+
+    ``scale_weight`` of the scale-gauge prior ``w·n nᵀ`` defaults to 10³·max|diag| of the
+    reduced system (stiff against the data, which is flat along n).
+    """
+    H, b, M = frame_system(prob, lin, affine_prior)
+    H_dd = lin.H_dd * (1.0 + lam)
+    S, s = schur_complement(prob.host, lin.state, lin.H_fd, H_dd, lin.b_d, M)
+    A = H - S
+    r = -(b - s)
+    A[np.diag_indices_from(A)] += lam * np.diag(H)
+    a = prob.anchor
+    fixed = np.arange(NF * a, NF * a + NF)
+    if scale_gauge and prob.n_frames > 1:
+        n = scale_null_vector(prob.T_cw, a)
+        w = scale_weight
+        if w is None:
+            w = 1e3 * max(float(np.abs(np.diag(A)).max()), 1.0)
+        A += w * np.outer(n, n)
+    A[fixed, :] = 0.0
+    A[:, fixed] = 0.0
+    A[fixed, fixed] = 1.0
+    r[fixed] = 0.0
+    # frames without any residual (empty rows) get an identity block: zero step
+    empty = np.abs(A).sum(1) == 0.0
+    A[empty, empty] = 1.0
+    try:
+        x_F = np.linalg.solve(A, r)
+    except np.linalg.LinAlgError:
+        x_F = np.linalg.lstsq(A, r, rcond=None)[0]
+    x_d = back_substitute(x_F, prob.host, lin.state, lin.H_fd, H_dd, lin.b_d, M)
+    return x_F, x_d
+
+
+def apply_step(
+    prob: WindowProblem, x_F: np.ndarray, x_d: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trial state ``(T_cw, aff, idepth)``: ``T_cw ← exp(δ)·T_cw``, affine and idepth added.
+
+    An inverse depth that would turn non-positive is halved instead (kept in front).
+    """
+    T = np.empty_like(prob.T_cw)
+    aff = prob.aff.copy()
+    for f in range(prob.n_frames):
+        x = x_F[NF * f:NF * f + NF]
+        T[f] = se3_exp(np.ascontiguousarray(x[:6])) @ prob.T_cw[f]
+        aff[f] += x[6:8]
+    d = prob.idepth + x_d
+    bad = ~(d > 0)
+    d[bad] = 0.5 * prob.idepth[bad]
+    return T, aff, d
+
+
+@dataclass
+class OptimizeResult:
+    """What one window optimisation did."""
+
+    iterations: int
+    accepted: int
+    energy_start: float
+    energy_end: float
+    rmse_start: float
+    rmse_end: float
+    n_points: int
+    n_residuals: int
+    removed: int = 0
+    times_ms: dict[str, float] = field(default_factory=dict)
+
+
+def _rmse(lin: Linearization) -> float:
+    n = int((lin.state == 3).sum())
+    e = float(lin.energy[lin.state == 3].sum())
+    return float(np.sqrt(e / (8 * n))) if n else float("nan")
+
+
+def optimize_problem(prob: WindowProblem, settings: BASettings,
+                     lin: Linearization | None = None) -> tuple[OptimizeResult, Linearization]:
+    """LM on ``prob`` in place (its T_cw, aff, idepth are updated); returns the result and
+    the linearisation at the final state."""
+    prior = (settings.affine_prior_a, settings.affine_prior_b)
+    if lin is None:
+        lin = linearize(prob, settings.huber, True, affine_prior=prior)
+    e0 = lin.total_energy
+    rmse0 = _rmse(lin)
+    lam = settings.lambda_init
+    accepted = 0
+    it = 0
+    t_solve = t_lin = 0.0
+    for it in range(1, settings.iterations + 1):  # noqa: B007
+        t0 = time.perf_counter()
+        x_F, x_d = solve_step(prob, lin, lam, prior, settings.scale_gauge)
+        if not (np.isfinite(x_F).all() and np.isfinite(x_d).all()):
+            lam *= 10.0  # a singular system: damp harder (counts as a rejected step)
+            continue
+        T, aff, d = apply_step(prob, x_F, x_d)
+        t1 = time.perf_counter()
+        trial = linearize(prob, settings.huber, True, T, aff, d, affine_prior=prior)
+        t2 = time.perf_counter()
+        t_solve += t1 - t0
+        t_lin += t2 - t1
+        if trial.total_energy < lin.total_energy:
+            rel = (lin.total_energy - trial.total_energy) / max(lin.total_energy, 1e-12)
+            prob.T_cw, prob.aff, prob.idepth = T, aff, d
+            lin = trial
+            accepted += 1
+            lam *= 0.25
+            if rel < 1e-4:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e6:
+                break
+    res = OptimizeResult(it, accepted, e0, lin.total_energy, rmse0, _rmse(lin),
+                         prob.n_points, int((lin.state == 3).sum()),
+                         times_ms={"solve": 1e3 * t_solve, "linearize": 1e3 * t_lin})
+    return res, lin
+
+
+class WindowBA:
+    """The mapper's bundle adjustment: bookkeeping across keyframes + one call per keyframe.
+
+    Keeps per keyframe (by ``frame_index``) its outlier threshold and the affine prior mean
+    (the tracked (A, B) when it first entered the BA). The window just drops keyframes that
+    leave (no marginalisation prior yet).
+    """
+
+    def __init__(self, cfg: Any, K: np.ndarray) -> None:
+        self.settings = BASettings.from_config(cfg)
+        self.K = np.asarray(K, np.float64)
+        self.energy_th: dict[int, float] = {}
+        self.aff_prior: dict[int, np.ndarray] = {}
+        self.last: OptimizeResult | None = None
+
+    def optimize(self, window: list[Any]) -> OptimizeResult | None:
+        """Optimise the window in place (poses, affine, idepths) and drop outlier points."""
+        if len(window) < 2 or sum(len(kf.active) for kf in window) == 0:
+            return None
+        t0 = time.perf_counter()
+        s = self.settings
+        for kf in window:
+            self.aff_prior.setdefault(kf.frame_index, np.asarray(kf.affine, np.float64).copy())
+        fresh = [f for f, kf in enumerate(window) if kf.frame_index not in self.energy_th]
+        th = np.array([self.energy_th.get(kf.frame_index, 0.0) for kf in window])
+        th[fresh] = 8.0 * 8.0 * 8.0
+        prior = np.stack([self.aff_prior[kf.frame_index] for kf in window])
+        prob, kept = build_window(window, self.K, th, prior)
+        t1 = time.perf_counter()
+        lin = linearize(prob, s.huber, True, affine_prior=(s.affine_prior_a, s.affine_prior_b))
+        if fresh:
+            for f in fresh:
+                prob.energy_th[f] = frame_energy_threshold(lin, f)
+                self.energy_th[window[f].frame_index] = float(prob.energy_th[f])
+            lin = linearize(prob, s.huber, True,
+                            affine_prior=(s.affine_prior_a, s.affine_prior_b))
+        res, lin = optimize_problem(prob, s, lin)
+        drop = outlier_points(lin, prob.idepth, s.min_good)
+        res.removed = write_back(window, prob, kept, drop)
+        live = {kf.frame_index for kf in window}
+        for d in (self.energy_th, self.aff_prior):
+            for k in [k for k in d if k not in live]:
+                del d[k]
+        res.times_ms["build"] = 1e3 * (t1 - t0)
+        res.times_ms["total"] = 1e3 * (time.perf_counter() - t0)
+        log.debug("BA: %d its (%d acc), rmse %.3f -> %.3f, %d pts, %d res, %d removed, %.1f ms",
+                  res.iterations, res.accepted, res.rmse_start, res.rmse_end, res.n_points,
+                  res.n_residuals, res.removed, res.times_ms["total"])
+        self.last = res
+        return res

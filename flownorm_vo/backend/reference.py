@@ -1,0 +1,202 @@
+"""Numpy reference twins of the BA kernels (tests and benchmarks only; slow, dense).
+
+* :func:`linearize_window_reference` — same outputs as ``linearize.linearize_window``,
+  vectorised over (point, target, pattern pixel);
+* :func:`dense_system_reference` — the full Jacobian in *absolute* parameters (host blocks
+  built with the adjoint directly, not through the per-pair map) and ``JᵀWJ``, ``JᵀWr``;
+* :func:`dense_step_reference` — the damped, gauge-fixed step solved on the full
+  (frames + points) system without any Schur complement.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from flownorm_vo.backend.linearize import NF, PAIR_IN, PAIR_NONE, PAIR_OOB, PAIR_OUTLIER
+from flownorm_vo.backend.window import WindowProblem
+from flownorm_vo.frontend.pattern import GRADIENT_WEIGHT_C, PATTERN
+from flownorm_vo.geometry.lie import se3_adjoint
+from flownorm_vo.kernels.reference import sample_bilinear3
+
+
+def pattern_residuals_reference(
+    prob: WindowProblem, T_cw: np.ndarray, aff: np.ndarray, idepth: np.ndarray, huber: float
+) -> dict[str, np.ndarray]:
+    """Per (point, target, pattern pixel) residual pieces as (N, F, 8) arrays (dict)."""
+    n, F = prob.n_points, T_cw.shape[0]
+    fx, fy, cx, cy = prob.cam
+    hgt, wid = prob.img3.shape[1:3]
+    out = {k: np.zeros((n, F, 8)) for k in
+           ("r", "W", "E", "gx", "gy", "xn", "yn", "iz", "ok", "ea", "wgrad")}
+    out["ok"] = np.zeros((n, F, 8), bool)
+    uk = prob.u[:, None] + PATTERN[None, :, 0]
+    vk = prob.v[:, None] + PATTERN[None, :, 1]
+    rays = np.stack([(uk - cx) / fx, (vk - cy) / fy, np.ones_like(uk)], -1)  # (N, 8, 3)
+    for t in range(F):
+        T_th = T_cw[t][None] @ np.linalg.inv(T_cw[prob.host])  # (N, 4, 4)
+        q = np.einsum("nij,nkj->nki", T_th[:, :3, :3], rays) + T_th[:, None, :3, 3] * \
+            idepth[:, None, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iz = 1.0 / q[..., 2]
+            xn, yn = q[..., 0] * iz, q[..., 1] * iz
+        ku, kv = fx * xn + cx, fy * yn + cy
+        ok = (q[..., 2] > 0) & (idepth[:, None] > 0) & (ku > 2) & (kv > 2) & \
+            (ku < wid - 3) & (kv < hgt - 3)
+        s = np.full((*ku.shape, 3), np.nan)
+        s[ok] = sample_bilinear3(prob.img3[t], ku[ok], kv[ok])
+        ok &= np.isfinite(s).all(-1)
+        ea = np.exp(aff[t, 0] - aff[prob.host, 0])[:, None]
+        r = s[..., 0] - ea * (prob.color - aff[prob.host, 1][:, None]) - aff[t, 1]
+        g2 = s[..., 1] ** 2 + s[..., 2] ** 2
+        w = 0.5 * (prob.weight + np.sqrt(GRADIENT_WEIGHT_C / (GRADIENT_WEIGHT_C + g2)))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hw = np.where(np.abs(r) <= huber, 1.0, huber / np.abs(r))
+        for key, val in (("r", r), ("W", w * w * hw), ("E", w * w * hw * r * r * (2 - hw)),
+                         ("gx", s[..., 1]), ("gy", s[..., 2]), ("xn", xn), ("yn", yn),
+                         ("iz", iz), ("ok", ok), ("ea", np.broadcast_to(ea, r.shape)),
+                         ("wgrad", w * w * hw * g2)):
+            out[key][:, t] = val
+    return out
+
+
+def _pose_jac(gx: Any, gy: Any, xn: Any, yn: Any, idn: Any, fx: float, fy: float) -> np.ndarray:
+    dxf, dyf = gx * fx, gy * fy
+    return np.stack([idn * dxf, idn * dyf, -idn * (xn * dxf + yn * dyf),
+                     -(xn * yn * dxf + (1 + yn * yn) * dyf), (1 + xn * xn) * dxf + xn * yn * dyf,
+                     xn * dyf - yn * dxf], -1)
+
+
+def pair_states_reference(
+    prob: WindowProblem, pieces: dict[str, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(state (N, F) int8, energy (N, F)) from the pattern pieces (rules of the kernel)."""
+    n, F = pieces["r"].shape[:2]
+    th = np.maximum(prob.energy_th[prob.host][:, None], prob.energy_th[None, :])
+    all_ok = pieces["ok"].all(-1)
+    e = np.where(pieces["ok"], pieces["E"], 0.0).sum(-1)
+    wg = np.where(pieces["ok"], pieces["wgrad"], 0.0).sum(-1)
+    state = np.full((n, F), PAIR_IN, np.int8)
+    state[(e > th) | (wg < 2.0)] = PAIR_OUTLIER
+    state[~all_ok] = PAIR_OOB
+    state[np.arange(n), prob.host] = PAIR_NONE
+    energy = np.where(state == PAIR_IN, e, th)
+    energy[state == PAIR_NONE] = 0.0
+    return state, energy
+
+
+def linearize_window_reference(
+    prob: WindowProblem, huber: float, T_cw: np.ndarray | None = None,
+    aff: np.ndarray | None = None, idepth: np.ndarray | None = None,
+) -> tuple[np.ndarray, ...]:
+    """Numpy twin of ``linearize_window`` (with Jacobians): the same 7 outputs."""
+    T_cw = prob.T_cw if T_cw is None else T_cw
+    aff = prob.aff if aff is None else aff
+    idepth = prob.idepth if idepth is None else idepth
+    P = pattern_residuals_reference(prob, T_cw, aff, idepth, huber)
+    state, energy = pair_states_reference(prob, P)
+    n, F = state.shape
+    fx, fy = prob.cam[:2]
+    J = np.zeros((n, F, 8, NF))
+    J[..., :6] = _pose_jac(P["gx"], P["gy"], P["xn"], P["yn"], idepth[:, None, None] * P["iz"],
+                           fx, fy)
+    aff_h = aff[prob.host]
+    J[..., 6] = -P["ea"] * (prob.color[:, None, :] - aff_h[:, 1][:, None, None])
+    J[..., 7] = -1.0
+    T_th = np.einsum("tij,njk->ntik", T_cw, np.linalg.inv(T_cw[prob.host]))
+    t = T_th[..., :3, 3]  # (N, F, 3)
+    jd = (P["gx"] * fx * (t[..., 0:1] - P["xn"] * t[..., 2:3])
+          + P["gy"] * fy * (t[..., 1:2] - P["yn"] * t[..., 2:3])) * P["iz"]
+    m = (state == PAIR_IN)[..., None] * np.ones(8)
+    W = np.where(m > 0, P["W"], 0.0)
+    r = np.where(m > 0, P["r"], 0.0)
+    jd = np.where(m > 0, jd, 0.0)
+    J = np.where(m[..., None] > 0, J, 0.0)
+    H_rel = np.zeros((F, F, NF, NF))
+    b_rel = np.zeros((F, F, NF))
+    for p in range(n):
+        h = prob.host[p]
+        H_rel[h] += np.einsum("tki,tk,tkj->tij", J[p], W[p], J[p])
+        b_rel[h] += np.einsum("tki,tk,tk->ti", J[p], W[p], r[p])
+    H_dd = (W * jd * jd).sum((1, 2))
+    b_d = (W * jd * r).sum((1, 2))
+    H_fd = np.einsum("ntki,ntk,ntk->nti", J, W, jd)
+    return state, energy, H_rel, b_rel, H_dd, b_d, H_fd
+
+
+def dense_system_reference(
+    prob: WindowProblem, huber: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Full ``(H (D, D), b (D,), J (R, D), W (R,), r (R,))`` with D = 8F + N over IN pairs.
+
+    Columns: frame slot f at 8f..8f+7 = (v, ω, A, B), then one idepth per point. Host
+    columns use ``∂r/∂δ_h = −J_pose·Ad(T_th)``, ``∂r/∂A_h = exp(α)(c − B_h)``,
+    ``∂r/∂B_h = exp(α)`` directly.
+    """
+    P = pattern_residuals_reference(prob, prob.T_cw, prob.aff, prob.idepth, huber)
+    state, _ = pair_states_reference(prob, P)
+    n, F = state.shape
+    fx, fy = prob.cam[:2]
+    D = NF * F + n
+    rows, Ws, rs = [], [], []
+    for p, t in zip(*np.nonzero(state == PAIR_IN), strict=True):
+        h = prob.host[p]
+        T_th = prob.T_cw[t] @ np.linalg.inv(prob.T_cw[h])
+        Ad = se3_adjoint(np.ascontiguousarray(T_th))
+        ea = np.exp(prob.aff[t, 0] - prob.aff[h, 0])
+        for k in range(8):
+            idn = prob.idepth[p] * P["iz"][p, t, k]
+            Jp = _pose_jac(P["gx"][p, t, k], P["gy"][p, t, k], P["xn"][p, t, k],
+                           P["yn"][p, t, k], idn, fx, fy)
+            row = np.zeros(D)
+            row[NF * t:NF * t + 6] = Jp
+            row[NF * h:NF * h + 6] += -Jp @ Ad
+            ch = prob.color[p, k] - prob.aff[h, 1]
+            row[NF * t + 6] = -ea * ch
+            row[NF * t + 7] = -1.0
+            row[NF * h + 6] = ea * ch
+            row[NF * h + 7] = ea
+            tt = T_th[:3, 3]
+            iz = P["iz"][p, t, k]
+            row[NF * F + p] = (P["gx"][p, t, k] * fx * (tt[0] - P["xn"][p, t, k] * tt[2])
+                               + P["gy"][p, t, k] * fy * (tt[1] - P["yn"][p, t, k] * tt[2])) * iz
+            rows.append(row)
+            Ws.append(P["W"][p, t, k])
+            rs.append(P["r"][p, t, k])
+    J = np.array(rows).reshape(-1, D)
+    W = np.array(Ws)
+    r = np.array(rs)
+    H = J.T @ (W[:, None] * J)
+    b = J.T @ (W * r)
+    return H, b, J, W, r
+
+
+def dense_step_reference(
+    prob: WindowProblem, H: np.ndarray, b: np.ndarray, lam: float,
+    affine_prior: tuple[float, float], scale_null: np.ndarray, scale_weight: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The optimizer's step solved on the full system (no Schur): ``(x_F, x_d)``.
+
+    Same modifications as ``optimizer.solve_step``: affine priors, ``diag·(1+λ)`` damping,
+    the scale-gauge prior ``w·n nᵀ`` on the frame block, the anchor's 8 parameters fixed.
+    """
+    F = prob.n_frames
+    nf = NF * F
+    A = H.copy()
+    g = b.copy()
+    da = prob.aff - prob.aff_prior
+    for f in range(F):
+        A[NF * f + 6, NF * f + 6] += affine_prior[0]
+        A[NF * f + 7, NF * f + 7] += affine_prior[1]
+        g[NF * f + 6] += affine_prior[0] * da[f, 0]
+        g[NF * f + 7] += affine_prior[1] * da[f, 1]
+    A[np.diag_indices_from(A)] *= 1.0 + lam
+    A[:nf, :nf] += scale_weight * np.outer(scale_null, scale_null)
+    fixed = np.arange(NF * prob.anchor, NF * prob.anchor + NF)
+    A[fixed, :] = 0.0
+    A[:, fixed] = 0.0
+    A[fixed, fixed] = 1.0
+    g[fixed] = 0.0
+    x = np.linalg.solve(A, -g)
+    return x[:nf], x[nf:]

@@ -1,0 +1,251 @@
+"""The BA window as flat arrays: keyframe states, points, per-frame thresholds, energy.
+
+:class:`WindowProblem` is what the kernels of :mod:`.linearize` and :mod:`.schur` see:
+structure-of-arrays points and stacked keyframe images. :func:`build_window` makes one from
+the mapper's keyframes and :func:`write_back` returns the optimised states and the surviving
+points to them. :class:`BASettings` reads the optional ``mapping`` config keys.
+
+Convention:
+    frame slot f is ``window[f]``; poses are kept as ``T_cw = T_world_cam⁻¹`` (world→camera,
+    DSO's worldToCam) because the BA increments them on the left; affine (A, B) is absolute
+    with I_frame ≈ exp(A)·I_first + B.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flownorm_vo.backend.linearize import PAIR_IN, PAIR_NONE, PAIR_OUTLIER, linearize_window
+from flownorm_vo.frontend.pattern import GRADIENT_WEIGHT_C, PATTERN, host_pattern
+
+#: DSO's initial frameEnergyTH: 8 pattern pixels × 8².
+INITIAL_ENERGY_TH = 8.0 * 8.0 * 8.0
+
+
+@dataclass
+class BASettings:
+    """Window BA settings; ``from_config`` reads them off the ``mapping`` config (getattr).
+
+    Proposed ``MappingConfig`` keys (same names): ``bundle_adjustment`` (bool),
+    ``ba_iterations`` (DSO maxOptIterations 6), ``ba_huber`` (9), ``ba_affine_prior_a`` /
+    ``ba_affine_prior_b`` (weights pulling (A, B) to their tracked values), ``ba_min_good``
+    (points with fewer IN residuals are dropped), ``ba_lambda`` (initial LM λ).
+    """
+
+    enabled: bool = True
+    iterations: int = 6
+    huber: float = 9.0
+    affine_prior_a: float = 1e8
+    affine_prior_b: float = 1e5
+    min_good: int = 1
+    lambda_init: float = 1e-2
+    scale_gauge: bool = True
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> BASettings:
+        d = cls()
+        return cls(
+            enabled=bool(getattr(cfg, "bundle_adjustment", d.enabled)),
+            iterations=int(getattr(cfg, "ba_iterations", d.iterations)),
+            huber=float(getattr(cfg, "ba_huber", d.huber)),
+            affine_prior_a=float(getattr(cfg, "ba_affine_prior_a", d.affine_prior_a)),
+            affine_prior_b=float(getattr(cfg, "ba_affine_prior_b", d.affine_prior_b)),
+            min_good=int(getattr(cfg, "ba_min_good", d.min_good)),
+            lambda_init=float(getattr(cfg, "ba_lambda", d.lambda_init)),
+        )
+
+
+@dataclass
+class WindowProblem:
+    """Flat state of one window optimisation (F keyframes, N points).
+
+    Attributes:
+        cam: (4,) float64 level-0 (fx, fy, cx, cy).
+        img3: (F, H, W, 3) float32 level-0 [I, dx, dy] of each keyframe.
+        T_cw: (F, 4, 4) float64 world→camera poses.
+        aff: (F, 2) float64 absolute (A, B); aff_prior: (F, 2) their prior means.
+        energy_th: (F,) float64 per-frame outlier thresholds (DSO frameEnergyTH).
+        u, v, idepth: (N,) float64 host pixels and inverse depths; host: (N,) int64 slots.
+        color, weight: (N, 8) float64 host pattern intensities and gradient weights.
+        anchor: slot whose 8 parameters are held fixed (the gauge: pose and brightness).
+    """
+
+    cam: np.ndarray
+    img3: np.ndarray
+    T_cw: np.ndarray
+    aff: np.ndarray
+    aff_prior: np.ndarray
+    energy_th: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    idepth: np.ndarray
+    host: np.ndarray
+    color: np.ndarray
+    weight: np.ndarray
+    anchor: int = 0
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.T_cw.shape[0])
+
+    @property
+    def n_points(self) -> int:
+        return int(self.u.shape[0])
+
+    def copy_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.T_cw.copy(), self.aff.copy(), self.idepth.copy()
+
+
+def host_patterns(pyr: Any, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                  np.ndarray]:
+    """(color (N, 8), weight (N, 8), valid (N,)) of host pixels (u, v) on level 0 of ``pyr``."""
+    img3 = pyr.img3[0]
+    c, w, _, valid = host_pattern(
+        np.ascontiguousarray(pyr.images[0], np.float32),
+        np.ascontiguousarray(img3[:, :, 1]), np.ascontiguousarray(img3[:, :, 2]),
+        u.astype(np.float32), v.astype(np.float32), PATTERN, GRADIENT_WEIGHT_C,
+    )
+    return c.astype(np.float64), w.astype(np.float64), valid
+
+
+def build_window(
+    keyframes: list[Any],
+    K: np.ndarray,
+    energy_th: np.ndarray | None = None,
+    aff_prior: np.ndarray | None = None,
+) -> tuple[WindowProblem, list[np.ndarray]]:
+    """A :class:`WindowProblem` from keyframes (``T_world_cam``, ``affine``, ``pyramid``,
+    ``active``); returns it and, per keyframe, the indices of its points that entered
+    (points whose pattern leaves the host image are left out)."""
+    F = len(keyframes)
+    T_cw = np.stack([np.linalg.inv(kf.T_world_cam) for kf in keyframes])
+    aff = np.stack([np.asarray(kf.affine, np.float64) for kf in keyframes])
+    img3 = np.stack([kf.pyramid.img3[0] for kf in keyframes])
+    us, vs, ds, hs, cs, ws, kept = [], [], [], [], [], [], []
+    for f, kf in enumerate(keyframes):
+        a = kf.active
+        if len(a) == 0:
+            kept.append(np.zeros(0, np.int64))
+            continue
+        c, w, valid = host_patterns(kf.pyramid, a.u, a.v)
+        valid &= np.isfinite(a.idepth) & (a.idepth > 0)
+        idx = np.flatnonzero(valid)
+        kept.append(idx)
+        us.append(a.u[idx])
+        vs.append(a.v[idx])
+        ds.append(a.idepth[idx])
+        hs.append(np.full(idx.size, f, np.int64))
+        cs.append(c[idx])
+        ws.append(w[idx])
+    if us:
+        u, v, d = np.concatenate(us), np.concatenate(vs), np.concatenate(ds)
+        host, color, weight = np.concatenate(hs), np.concatenate(cs), np.concatenate(ws)
+    else:
+        u = v = d = np.zeros(0)
+        host = np.zeros(0, np.int64)
+        color = weight = np.zeros((0, 8))
+    cam = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
+    th = np.full(F, INITIAL_ENERGY_TH) if energy_th is None else np.asarray(energy_th, float)
+    prior = aff.copy() if aff_prior is None else np.asarray(aff_prior, np.float64)
+    anchor = int(np.argmin([kf.frame_index for kf in keyframes])) if F else 0
+    prob = WindowProblem(cam, np.ascontiguousarray(img3), T_cw, aff, prior, th,
+                         np.ascontiguousarray(u), np.ascontiguousarray(v),
+                         np.ascontiguousarray(d), host, np.ascontiguousarray(color),
+                         np.ascontiguousarray(weight), anchor)
+    return prob, kept
+
+
+@dataclass
+class Linearization:
+    """Output of one :func:`linearize` call (see ``linearize_window`` for the fields)."""
+
+    state: np.ndarray
+    energy: np.ndarray
+    H_rel: np.ndarray
+    b_rel: np.ndarray
+    H_dd: np.ndarray
+    b_d: np.ndarray
+    H_fd: np.ndarray
+    total_energy: float
+
+
+def linearize(
+    prob: WindowProblem,
+    huber: float,
+    with_jacobians: bool = True,
+    T_cw: np.ndarray | None = None,
+    aff: np.ndarray | None = None,
+    idepth: np.ndarray | None = None,
+    affine_prior: tuple[float, float] = (0.0, 0.0),
+) -> Linearization:
+    """Residuals (and normal-equation pieces) at the given or the problem's state.
+
+    ``total_energy`` = Σ pair energies (OOB and outlier pairs at their threshold) + affine
+    prior ``Σ_f w_A (A_f − A°_f)² + w_B (B_f − B°_f)²``.
+    """
+    T_cw = prob.T_cw if T_cw is None else T_cw
+    aff = prob.aff if aff is None else aff
+    idepth = prob.idepth if idepth is None else idepth
+    out = linearize_window(prob.u, prob.v, idepth, prob.host, prob.color, prob.weight,
+                           prob.img3, T_cw, aff, prob.energy_th, prob.cam, huber,
+                           with_jacobians)
+    state, energy = out[0], out[1]
+    e = float(energy[state != PAIR_NONE].sum())
+    da = aff - prob.aff_prior
+    e += float(affine_prior[0] * (da[:, 0] ** 2).sum() + affine_prior[1] * (da[:, 1] ** 2).sum())
+    return Linearization(*out, total_energy=e)
+
+
+def frame_energy_threshold(lin: Linearization, slot: int) -> float:
+    """DSO's frameEnergyTH of a new keyframe from the pair energies that target it:
+    ``(0.5·26 + 0.5·1.5·sqrt(p70))²`` with p70 the 70th percentile (initial value if none)."""
+    col = lin.state[:, slot]
+    e = lin.energy[(col == PAIR_IN) | (col == PAIR_OUTLIER), slot]
+    if e.size < 10:
+        return INITIAL_ENERGY_TH
+    p70 = float(np.quantile(e, 0.7))
+    return (0.5 * 26.0 + 0.5 * 1.5 * np.sqrt(p70)) ** 2
+
+
+def point_quality(lin: Linearization) -> tuple[np.ndarray, np.ndarray]:
+    """Per point ``(n_in (N,), n_outlier (N,))``: its IN and OUTLIER pair counts."""
+    return (lin.state == PAIR_IN).sum(1), (lin.state == PAIR_OUTLIER).sum(1)
+
+
+def outlier_points(lin: Linearization, idepth: np.ndarray, min_good: int) -> np.ndarray:
+    """(N,) bool: points to drop — fewer than ``min_good`` IN pairs, or a non-positive /
+    non-finite inverse depth. Outlier pairs themselves only leave the normal equations (they
+    are re-tested at every linearisation); a point goes when none of its pairs is good, as
+    DSO's ``removeOutliers`` drops points without residuals."""
+    n_in, _ = point_quality(lin)
+    return (n_in < min_good) | ~np.isfinite(idepth) | (idepth <= 0)
+
+
+def write_back(keyframes: list[Any], prob: WindowProblem, kept: list[np.ndarray],
+               drop: np.ndarray) -> int:
+    """Store the optimised poses, affine and idepths in the keyframes; remove dropped points.
+
+    Returns the number of points removed (dropped by the BA or invalid at build time).
+    """
+    from flownorm_vo.system import ActivePoints
+
+    removed = 0
+    start = 0
+    for f, kf in enumerate(keyframes):
+        kf.T_world_cam = np.linalg.inv(prob.T_cw[f])
+        kf.affine = prob.aff[f].copy()
+        idx = kept[f]
+        n_before = len(kf.active)
+        if n_before == 0:
+            continue
+        sl = slice(start, start + idx.size)
+        start += idx.size
+        keep = ~drop[sl]
+        sel = idx[keep]
+        a = kf.active
+        kf.active = ActivePoints(a.u[sel].copy(), a.v[sel].copy(), prob.idepth[sl][keep].copy())
+        removed += n_before - sel.size
+    return removed

@@ -1,0 +1,287 @@
+"""Window BA: kernels vs numpy twins, Jacobians vs central differences, Hessian and Schur
+solve vs the dense system, optimizer convergence, outliers and the gauge."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from flownorm_vo.backend import reference as ref
+from flownorm_vo.backend.linearize import NF, PAIR_IN, linearize_window, relative_pieces
+from flownorm_vo.backend.optimizer import (
+    WindowBA,
+    frame_system,
+    optimize_problem,
+    scale_null_vector,
+    solve_step,
+)
+from flownorm_vo.backend.schur import point_columns, schur_complement
+from flownorm_vo.backend.window import (
+    BASettings,
+    WindowProblem,
+    build_window,
+    host_patterns,
+    linearize,
+    outlier_points,
+)
+from flownorm_vo.frontend.pyramid import Pyramid
+from flownorm_vo.geometry.lie import se3_exp
+
+W, H = 160, 120
+K = np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
+PLANE_Z = 3.0
+
+
+def texture(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    return (120 + 50 * np.sin(3.1 * X + 0.4) * np.cos(2.7 * Y - 0.3)
+            + 30 * np.sin(9.0 * X - 6.0 * Y) + 20 * np.cos(7.0 * Y + 5.0 * X))
+
+
+def render(T_world_cam: np.ndarray) -> np.ndarray:
+    """(H, W) float32 image of the textured plane Z = PLANE_Z seen from T_world_cam."""
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    d = np.stack([(x - K[0, 2]) / K[0, 0], (y - K[1, 2]) / K[1, 1], np.ones_like(x)], -1)
+    dw = d @ T_world_cam[:3, :3].T
+    o = T_world_cam[:3, 3]
+    s = (PLANE_Z - o[2]) / dw[..., 2]
+    X = o[0] + s * dw[..., 0]
+    Y = o[1] + s * dw[..., 1]
+    return texture(X, Y).astype(np.float32)
+
+
+def true_idepth(T_world_cam: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    dw = d @ T_world_cam[:3, :3].T
+    return dw[:, 2] / (PLANE_Z - T_world_cam[2, 3])  # 1 / z_cam
+
+
+def make_window(rng: np.random.Generator, F: int = 3, n_per: int = 25) -> list:
+    """Keyframes (SimpleNamespace like system.Keyframe) on the plane scene, ground truth."""
+    from flownorm_vo.system import ActivePoints
+
+    kfs = []
+    for f in range(F):
+        xi = np.zeros(6)
+        if f:
+            xi[:3] = rng.normal(0, 0.08, 3)
+            xi[3:] = rng.normal(0, 0.02, 3)
+        T = se3_exp(xi)
+        u = rng.integers(20, W - 20, n_per).astype(np.float64)
+        v = rng.integers(20, H - 20, n_per).astype(np.float64)
+        pts = ActivePoints(u, v, true_idepth(T, u, v))
+        kfs.append(SimpleNamespace(frame_index=10 * f, T_world_cam=T, affine=np.zeros(2),
+                                   pyramid=Pyramid(render(T), K), active=pts))
+    return kfs
+
+
+def problem(seed: int = 0, F: int = 3, n_per: int = 25) -> tuple[WindowProblem, list]:
+    kfs = make_window(np.random.default_rng(seed), F, n_per)
+    prob, _ = build_window(kfs, K, energy_th=np.full(F, 1e9))
+    # a little brightness change so the affine Jacobians are exercised
+    prob.aff[:] = np.array([[0.0, 0.0], [0.05, 3.0], [-0.04, -2.0], [0.02, 1.0]][:F])
+    return prob, kfs
+
+
+def test_linearize_kernel_matches_numpy_twin() -> None:
+    prob, _ = problem(1)
+    prob.idepth *= np.random.default_rng(2).uniform(0.95, 1.05, prob.n_points)
+    out = linearize_window(prob.u, prob.v, prob.idepth, prob.host, prob.color, prob.weight,
+                           prob.img3, prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0, True)
+    twin = ref.linearize_window_reference(prob, 9.0)
+    assert (out[0] == twin[0]).all()
+    assert (out[0] == PAIR_IN).sum() > 0.8 * prob.n_points * 2
+    for a, b in zip(out[1:], twin[1:], strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-6 * (np.abs(b).max() + 1))
+
+
+def test_outlier_threshold_marks_pairs() -> None:
+    prob, _ = problem(1)
+    prob.aff[:] = 0.0  # the images are rendered without a brightness change
+    prob.color[:5] += 80.0  # five points with a wrong host intensity
+    prob.energy_th[:] = 512.0
+    lin = linearize(prob, 9.0)
+    twin_state, _ = ref.pair_states_reference(
+        prob, ref.pattern_residuals_reference(prob, prob.T_cw, prob.aff, prob.idepth, 9.0))
+    assert (lin.state == twin_state).all()
+    drop = outlier_points(lin, prob.idepth, 1)
+    assert drop[:5].all() and drop[5:].mean() < 0.1
+
+
+def _in_rows(prob: WindowProblem, T_cw, aff, idepth, mask) -> np.ndarray:
+    P = ref.pattern_residuals_reference(prob, T_cw, aff, idepth, 9.0)
+    return P["r"][mask]
+
+
+def test_jacobians_match_central_differences() -> None:
+    prob, _ = problem(3)
+    # planar images I = a·x + b·y + c: bilinear sampling and the pyramid's central-difference
+    # gradients are both exact there, so the check is tight
+    y, x = np.mgrid[0:H, 0:W].astype(np.float32)
+    for f, (a, b, c) in enumerate([(0.7, -0.4, 60.0), (0.9, 0.5, 40.0), (-0.6, 0.8, 150.0)]):
+        prob.img3[f] = np.stack([a * x + b * y + c, np.full_like(x, a), np.full_like(x, b)], -1)
+    _, _, J, _Wt, r0 = ref.dense_system_reference(prob, 9.0)
+    lin = linearize(prob, 9.0)
+    mask = np.repeat((lin.state == PAIR_IN)[..., None], 8, axis=2)
+    r_check = _in_rows(prob, prob.T_cw, prob.aff, prob.idepth, mask)
+    np.testing.assert_allclose(r_check, r0)
+    eps = 1e-5
+    F = prob.n_frames
+    errs = []
+    for f in range(F):
+        for i in range(NF):
+            def state(sign: float, f: int = f, i: int = i):
+                T, aff = prob.T_cw.copy(), prob.aff.copy()
+                if i < 6:
+                    xi = np.zeros(6)
+                    xi[i] = sign * eps
+                    T[f] = se3_exp(xi) @ T[f]
+                else:
+                    aff[f, i - 6] += sign * eps
+                return T, aff
+            rp = _in_rows(prob, *state(1.0), prob.idepth, mask)
+            rm = _in_rows(prob, *state(-1.0), prob.idepth, mask)
+            fd = (rp - rm) / (2 * eps)
+            an = J[:, NF * f + i]
+            errs.append(np.abs(fd - an).max() / (np.abs(an).max() + 1e-9))
+    for p in range(0, prob.n_points, 7):
+        d = prob.idepth.copy()
+        d[p] += eps
+        rp = _in_rows(prob, prob.T_cw, prob.aff, d, mask)
+        d[p] -= 2 * eps
+        rm = _in_rows(prob, prob.T_cw, prob.aff, d, mask)
+        fd = (rp - rm) / (2 * eps)
+        an = J[:, NF * F + p]
+        if np.abs(an).max() > 0:
+            errs.append(np.abs(fd - an).max() / np.abs(an).max())
+    assert len(errs) > 3 * NF
+    assert max(errs) < 2e-4, max(errs)  # float32 image rounding
+
+
+def test_accumulated_hessian_equals_dense() -> None:
+    prob, _ = problem(4)
+    lin = linearize(prob, 9.0)
+    Hd, bd, *_ = ref.dense_system_reference(prob, 9.0)
+    F = prob.n_frames
+    nf = NF * F
+    H, b, M = frame_system(prob, lin, (0.0, 0.0))
+    scale = np.abs(Hd).max()
+    np.testing.assert_allclose(H, Hd[:nf, :nf], atol=1e-9 * scale)
+    np.testing.assert_allclose(b, bd[:nf], atol=1e-9 * np.abs(bd).max())
+    np.testing.assert_allclose(lin.H_dd, np.diag(Hd)[nf:], rtol=1e-9, atol=1e-12 * scale)
+    np.testing.assert_allclose(lin.b_d, bd[nf:], rtol=1e-9, atol=1e-9 * np.abs(bd).max())
+    col = np.zeros((F, NF))
+    for p in range(prob.n_points):
+        point_columns(p, prob.host, lin.state, lin.H_fd, M, col)
+        np.testing.assert_allclose(col.ravel(), Hd[:nf, nf + p], atol=1e-9 * scale)
+    # the point block of the dense system is diagonal (one idepth per point)
+    Hpp = Hd[nf:, nf:]
+    assert np.abs(Hpp - np.diag(np.diag(Hpp))).max() == 0.0
+    # the Schur complement equals the dense one
+    S, s = schur_complement(prob.host, lin.state, lin.H_fd, lin.H_dd, lin.b_d, M)
+    Hfp = Hd[:nf, nf:]
+    np.testing.assert_allclose(S, Hfp @ np.diag(1 / np.diag(Hpp)) @ Hfp.T, atol=1e-9 * scale)
+    np.testing.assert_allclose(s, Hfp @ (bd[nf:] / np.diag(Hpp)), atol=1e-9 * np.abs(bd).max())
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.1])
+def test_schur_solve_equals_dense_solve(lam: float) -> None:
+    prob, _ = problem(5, F=4)
+    prob.idepth *= np.random.default_rng(6).uniform(0.9, 1.1, prob.n_points)
+    lin = linearize(prob, 9.0)
+    Hd, bd, *_ = ref.dense_system_reference(prob, 9.0)
+    prior = (1e4, 1e2)
+    n = scale_null_vector(prob.T_cw, prob.anchor)
+    w = 1e3 * np.abs(np.diag(Hd)).max()
+    x_F, x_d = solve_step(prob, lin, lam, prior, True, scale_weight=w)
+    y_F, y_d = ref.dense_step_reference(prob, Hd, bd, lam, prior, n, w)
+    np.testing.assert_allclose(x_F, y_F, rtol=1e-6, atol=1e-9 * np.abs(y_F).max())
+    np.testing.assert_allclose(x_d, y_d, rtol=1e-6, atol=1e-9 * np.abs(y_d).max())
+    a = prob.anchor
+    assert np.all(x_F[NF * a:NF * a + NF] == 0.0)  # gauge: the anchor does not move
+    assert abs(n @ x_F) < 1e-6 * np.linalg.norm(x_F)  # and the scale does not change
+
+
+def test_relative_pieces_host_map_is_minus_adjoint() -> None:
+    prob, _ = problem(7)
+    T_rel, M = relative_pieces(prob.T_cw, prob.aff)
+    h, t = 0, 2
+    xi = np.random.default_rng(0).normal(0, 1e-6, 6)
+    # moving the host by exp(xi) on T_cw moves T_th by exp(M[:6,:6] xi) on the left
+    T_new = prob.T_cw[t] @ np.linalg.inv(se3_exp(xi) @ prob.T_cw[h])
+    T_lin = se3_exp(M[h, t, :6, :6] @ xi) @ T_rel[h, t]
+    np.testing.assert_allclose(T_new, T_lin, atol=1e-11)
+
+
+def _rot_err(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    R = T_a[:3, :3].T @ T_b[:3, :3]
+    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+
+def test_optimizer_recovers_perturbed_window() -> None:
+    rng = np.random.default_rng(8)
+    prob, _kfs = problem(8, F=4, n_per=60)
+    prob.aff[:] = 0.0
+    prob.aff_prior[:] = 0.0
+    T_true = prob.T_cw.copy()
+    d_true = prob.idepth.copy()
+    for f in range(1, 4):
+        xi = np.concatenate([rng.normal(0, 0.004, 3), rng.normal(0, 0.004, 3)])
+        prob.T_cw[f] = se3_exp(xi) @ prob.T_cw[f]
+    prob.idepth *= rng.uniform(0.93, 1.07, prob.n_points)
+    rot0 = max(_rot_err(prob.T_cw[f], T_true[f]) for f in range(4))
+    derr0 = np.median(np.abs(prob.idepth / d_true - 1))
+    settings = BASettings(iterations=20, affine_prior_a=1e6, affine_prior_b=1e4)
+    res, _lin = optimize_problem(prob, settings)
+    assert res.energy_end < 0.05 * res.energy_start
+    assert res.rmse_end < 0.5
+    rot1 = max(_rot_err(prob.T_cw[f], T_true[f]) for f in range(4))
+    # scale is a gauge: compare inverse depths after the best common factor
+    ratio = prob.idepth / d_true
+    derr1 = np.median(np.abs(ratio / np.median(ratio) - 1))
+    assert rot1 < 0.2 * rot0, (rot0, rot1)
+    assert derr1 < 0.2 * derr0, (derr0, derr1)
+    np.testing.assert_array_equal(prob.T_cw[0], T_true[0])  # anchor fixed
+
+
+def test_window_ba_writes_back_and_drops_outliers() -> None:
+    kfs = make_window(np.random.default_rng(9), F=3, n_per=40)
+    for kf in kfs[1:]:  # noisy inverse depths, three impossible points in keyframe 1
+        kf.active.idepth = kf.active.idepth * 1.03
+    kfs[1].active.idepth[:3] = 8.0  # far too close: photometrically inconsistent
+    cfg = SimpleNamespace(ba_affine_prior_a=1e6, ba_affine_prior_b=1e4)
+    ba = WindowBA(cfg, K)
+    n_before = sum(len(kf.active) for kf in kfs)
+    res = ba.optimize(kfs)
+    assert res is not None and res.accepted >= 1
+    assert res.rmse_end < res.rmse_start
+    assert res.removed >= 3
+    assert sum(len(kf.active) for kf in kfs) == n_before - res.removed
+    assert not np.any(kfs[1].active.idepth > 4.0)  # the impossible points are gone
+    assert set(ba.energy_th) == {kf.frame_index for kf in kfs}
+
+
+def test_host_patterns_flag_border_points() -> None:
+    kfs = make_window(np.random.default_rng(10), F=1, n_per=3)
+    _c, w, valid = host_patterns(kfs[0].pyramid, np.array([1.0, 50.0]), np.array([50.0, 50.0]))
+    assert not valid[0] and valid[1]
+    assert np.all((w[1] > 0) & (w[1] <= 1))
+
+
+@pytest.mark.slow
+def test_vo_with_ba_beats_vo_without_on_rendered_sequence(tmp_path: Path) -> None:
+    """End to end: the hand-held room (seed 1, 120 frames); BA must cut the ATE by ≥ 30 %."""
+    from flownorm_vo.config import load_config
+    from flownorm_vo.run import run_sequence
+    from flownorm_vo.synth import load_preset, render_sequence
+
+    seq = tmp_path / "seq"
+    render_sequence(load_preset("handheld_room"), seq, frames=120, seed=1)
+    ate = {}
+    for ba in (False, True):
+        cfg = load_config(None, ["method=dso", f"mapping.bundle_adjustment={str(ba).lower()}"])
+        summary = run_sequence(seq, cfg, tmp_path / f"out_{ba}", progress=False)
+        ate[ba] = summary["metrics"]["ate_percent"]
+    assert ate[True] < 0.7 * ate[False], ate
