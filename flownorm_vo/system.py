@@ -95,6 +95,12 @@ class Keyframe:
     first_rmse: float = math.nan
     frames_tracked: int = 0
 
+    def release(self) -> None:
+        """Drop the image data of a keyframe that left the window (memory stays flat)."""
+        self.pyramid = None  # type: ignore[assignment]
+        self.immature = self.immature.subset(np.zeros(len(self.immature), bool))
+        self.active = ActivePoints.empty()
+
 
 @dataclass
 class FrameShell:
@@ -434,7 +440,7 @@ class System:
         self.tracker = CoarseTracker(cfg.tracker)
         self.mapper = Mapper(cfg.mapping, self.K, self.width, self.height, cfg.seed)
         self.shells: list[FrameShell] = []
-        self.keyframes_all: list[KeyframeRecord] = []
+        self.keyframes_all: list[Keyframe] = []  # every keyframe ever made (poses refined by BA)
         self.losses = 0
         self.init_failures = 0
         self.visuals = False  # per-frame points/residuals/flow for a viewer (costs ~1 ms)
@@ -522,9 +528,14 @@ class System:
         gone = self.mapper.add_keyframe(kf)
         for g in gone:
             log.debug("keyframe %d left the window", g.frame_index)
-        self.keyframes_all.append(KeyframeRecord(kf.frame_index, kf.timestamp,
-                                                 kf.T_world_cam.copy()))
-        self.sink.on_keyframes(self.keyframes_all)
+            g.release()
+        self.keyframes_all.append(kf)
+        self.sink.on_keyframes(self.keyframe_records())
+
+    def keyframe_records(self) -> list[KeyframeRecord]:
+        """Every keyframe's latest pose (the BA refines those still in the window)."""
+        return [KeyframeRecord(k.frame_index, k.timestamp, k.T_world_cam.copy())
+                for k in self.keyframes_all]
 
     def _set_tracking_reference(self) -> None:
         ref = self.reference
@@ -659,6 +670,7 @@ class System:
         anchor = self._last.T_world_cam.copy() if self._last is not None else np.eye(4)
         for kf in self.mapper.window:
             self.mapper.map_points.append(self.mapper._world(kf))
+            kf.release()
         self.sink.on_reset(index, "tracking lost")
         log.warning("frame %d: tracking lost; re-initialising", index)
         self._reset_state(anchor)
@@ -667,10 +679,9 @@ class System:
 
     def finish(self, status: str = "finished", error: str | None = None) -> dict[str, Any]:
         """Final outputs (keyframes, map) to the sinks; returns the run's counters."""
-        self.sink.on_keyframes(self.keyframes_all, self.mapper.world_points(), final=True)
+        self.sink.on_keyframes(self.keyframe_records(), self.mapper.world_points(), final=True)
         self.sink.close(status, error)
         return {
-            "frames_tracked": len(self.shells),
             "keyframes": len(self.keyframes_all),
             "losses": self.losses,
             "init_failures": self.init_failures,

@@ -1,0 +1,90 @@
+"""The VO pipeline end to end on rendered sequences with known poses.
+
+Thresholds were set from measurements on this sequence (320×240, seed 2, 90 frames of the
+demo preset) with a margin: measured ATE 0.34 % (dso) / 0.42 % (flownorm, DIS flow) of the
+trajectory length at skip 1 and 0.44 % / 0.52 % at skip 3, no losses; the tests allow 1.5 %.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from flownorm_vo.config import load_config
+from flownorm_vo.run import run_sequence
+from flownorm_vo.system import trial_poses
+from flownorm_vo.trajectory import read_tum
+
+
+def _run(seq: Path, out: Path, *overrides: str) -> dict:
+    cfg = load_config(None, list(overrides))
+    return run_sequence(seq, cfg, out, progress=False)
+
+
+@pytest.mark.parametrize("method", ["dso", "flownorm"])
+@pytest.mark.parametrize("skip", [1, 3])
+def test_tracks_rendered_sequence_without_loss(
+    small_sequence: Path, tmp_path: Path, method: str, skip: int
+) -> None:
+    s = _run(small_sequence, tmp_path, f"method={method}", f"dataset.skip={skip}")
+    assert s["status"] == "finished"
+    assert s["losses"] == 0
+    assert s["frames_tracked"] >= s["frames"] - 8  # only the initialisation frames are missing
+    assert s["metrics"]["ate_percent"] < 1.5
+
+
+def test_flownorm_not_worse_than_dso_at_skip_1(small_sequence: Path, tmp_path: Path) -> None:
+    dso = _run(small_sequence, tmp_path / "dso", "method=dso")["metrics"]["ate_percent"]
+    fn = _run(small_sequence, tmp_path / "fn", "method=flownorm")["metrics"]["ate_percent"]
+    assert fn <= 1.5 * dso + 0.2
+
+
+def test_run_folder_outputs(small_sequence: Path, tmp_path: Path) -> None:
+    s = _run(small_sequence, tmp_path, "method=dso", "dataset.max_frames=40")
+    for name in ("trajectory.txt", "keyframes.txt", "summary.json", "config.yaml", "points.ply"):
+        assert (tmp_path / name).is_file(), name
+    traj = read_tum(tmp_path / "trajectory.txt")
+    assert len(traj) == s["frames_tracked"]
+    assert np.all(np.diff(traj.timestamps) > 0)
+    assert len(read_tum(tmp_path / "keyframes.txt")) == s["keyframes"]
+    assert load_config(tmp_path / "config.yaml").method == "dso"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert {"track", "mapping", "frame"} <= set(summary["timing_ms_per_frame"])
+
+
+def test_corrupted_sequence_is_lost_and_recovers(small_sequence: Path, tmp_path: Path) -> None:
+    seq = tmp_path / "corrupt"
+    shutil.copytree(small_sequence, seq)
+    black = seq / "images" / "00020.png"
+    cv2.imwrite(str(black), np.zeros_like(cv2.imread(str(black), cv2.IMREAD_UNCHANGED)))
+    shutil.copy(seq / "images" / "00035.png", seq / "images" / "00036.png")  # a duplicate
+    s = _run(seq, tmp_path / "out", "method=dso")
+    assert s["losses"] >= 1
+    assert s["resets"][0] == {"frame": 20, "reason": "tracking lost"}
+    stamps = read_tum(tmp_path / "out" / "trajectory.txt").timestamps
+    frames = np.rint(stamps * 30).astype(int)
+    assert 20 not in frames  # the black frame has no pose
+    assert (frames > 40).sum() >= 40  # re-initialised and tracking again
+    assert 36 in frames  # a duplicated frame is just zero motion, not a loss
+
+
+def test_trial_ladder_is_dsos() -> None:
+    assert len(trial_poses(None, None)) == 1
+    T_last_ref = np.eye(4)
+    T_last_ref[0, 3] = 0.1
+    V = np.eye(4)
+    V[0, 3] = -0.05  # the previous frame moved +0.05 in x
+    tries = trial_poses(T_last_ref, V)
+    assert len(tries) == 31
+    np.testing.assert_allclose(tries[0][0, 3], 0.15)  # constant motion
+    np.testing.assert_allclose(tries[1][0, 3], 0.20)  # double motion
+    np.testing.assert_allclose(tries[2][0, 3], 0.125)  # half motion
+    np.testing.assert_allclose(tries[3], T_last_ref)  # zero motion
+    np.testing.assert_allclose(tries[4], np.eye(4))  # back at the keyframe
+    angles = [np.degrees(np.arccos((np.trace(T[:3, :3]) - 1) / 2)) for T in tries[5:]]
+    assert np.allclose(sorted(angles)[:6], 2.29, atol=0.01)
