@@ -90,3 +90,14 @@ def test_reference_covers_every_leaf() -> None:
     keys = [row[0] for row in config_reference(Config)]
     assert "dataset.skip" in keys and "evaluation.align" in keys and "seed" in keys
     assert len(keys) == len(set(keys))
+
+
+def test_shipped_default_yaml_and_reference_are_current() -> None:
+    """configs/default.yaml and docs/configuration.md are generated; they must not drift."""
+    from flownorm_vo.commands import format_config_reference
+
+    root = Path(__file__).resolve().parents[1]
+    assert load_config(root / "configs" / "default.yaml") == load_config()
+    assert (root / "docs" / "configuration.md").read_text() == format_config_reference(), (
+        "regenerate: flownorm-vo config --reference > docs/configuration.md"
+    )

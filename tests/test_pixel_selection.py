@@ -96,5 +96,5 @@ def test_selected_pixels_have_high_gradient() -> None:
     img[:, :160] = 90.0  # left half flat
     dxs, dys = _pyramid_gradients(img)
     mask = PixelSelector(seed=0).select(dxs, dys, 1500)
-    ys, xs = np.nonzero(mask == 1)
+    _, xs = np.nonzero(mask == 1)
     assert xs.size > 0 and np.all(xs >= 158)
