@@ -81,6 +81,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", dest="json_out", metavar="FILE", help="also write the metrics as JSON")
     _add_config_args(p)
 
+    p = sub.add_parser("experiment", help="run an experiment spec (pair benchmark or skip sweep)")
+    p.add_argument("spec", help="YAML spec, e.g. configs/experiments/pairs.yaml")
+    p.add_argument("--out", required=True, help="output folder (results, tables, plots)")
+    p.add_argument("--scheduler", help="Dask scheduler address (tcp://host:port) to spread runs")
+    p.add_argument("--workers", type=int, help="local worker processes")
+    p.add_argument(
+        "--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
+        help="dotted override of the spec, e.g. --set skips=[1,4] (repeatable)",
+    )
+
+    p = sub.add_parser("report", help="tables and plots from an experiment's results")
+    p.add_argument("results", help="results folder or file of an experiment")
+    p.add_argument("--out", help="where to write (default: beside the results)")
+
     p = sub.add_parser("config", help="print the resolved configuration or its reference")
     p.add_argument("--reference", action="store_true", help="print the key reference (Markdown)")
     _add_config_args(p)

@@ -189,3 +189,37 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"{k}: {text}")
     sys.stdout.flush()
     return 0
+
+
+def _spec_kind(path: str) -> str:
+    from flownorm_vo.config import read_yaml
+
+    data = read_yaml(path)
+    return str(data.get("experiment", data.get("kind", "skip_sweep")))
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    """Run an experiment spec; its ``experiment:`` key says which kind."""
+    kind = _spec_kind(args.spec)
+    if kind == "pairs":
+        from flownorm_vo.evaluation.pairs import run_pair_benchmark
+
+        result = run_pair_benchmark(args.spec, args.out, args.overrides)
+        for name, path in sorted(result.get("paths", {}).items()):
+            print(f"{name}: {path}")
+        return 0
+    from flownorm_vo.experiments import run_experiment
+
+    store = run_experiment(args.spec, args.out, args.overrides, scheduler=args.scheduler,
+                           workers=args.workers)
+    print(f"results in {store}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Write the tables and plots of an experiment's results."""
+    from flownorm_vo.experiments import make_report
+
+    for path in make_report(args.results, args.out):
+        print(path)
+    return 0
