@@ -150,6 +150,18 @@ class FlowConfig:
 
 
 @dataclass
+class SystemConfig:
+    """How the frame loop runs."""
+
+    mode: str = option(
+        "deterministic",
+        "deterministic: track and map every frame in order (reproducible); realtime: "
+        "mapping in its own thread, tracking never waits on it or on late flow",
+        choices=("deterministic", "realtime"),
+    )
+
+
+@dataclass
 class Config:
     """Root of the configuration tree (``configs/default.yaml`` mirrors it)."""
 
@@ -159,6 +171,7 @@ class Config:
         "flownorm (flow-weighted coarse levels)",
         choices=("dso", "flowinit", "flownorm"),
     )
+    system: SystemConfig = option(default_factory=SystemConfig)
     dataset: DatasetConfig = option(default_factory=DatasetConfig)
     flow: FlowConfig = option(default_factory=FlowConfig)
     tracker: TrackerConfig = option(default_factory=TrackerConfig)

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -417,8 +419,42 @@ class Mapper:
 # --------------------------------------------------------------------------------------
 
 
+@dataclass
+class TrackingReference:
+    """What the tracking thread uses of the newest keyframe: a consistent snapshot.
+
+    The mapping thread builds a new one (tracker with the projected depth map, copies of
+    the keyframe's pose and brightness) and publishes it atomically, as DSO swaps its
+    ``coarseTracker_forNewKF``.
+    """
+
+    keyframe: Keyframe
+    T_world_ref: np.ndarray
+    affine: np.ndarray
+    tracker: CoarseTracker
+    frame_index: int
+
+
+@dataclass
+class _MappingJob:
+    pyramid: Pyramid
+    T_world_cam: np.ndarray
+    affine: np.ndarray
+    is_keyframe: bool
+    index: int
+    timestamp: float
+    exposure: float | None
+
+
 class System:
-    """Monocular DSO-style VO with FlowNorm / FlowInit; see the module docstring."""
+    """Monocular DSO-style VO with FlowNorm / FlowInit; see the module docstring.
+
+    ``cfg.system.mode``: ``deterministic`` tracks and maps every frame in order
+    (reproducible; tests and evaluation), ``realtime`` maps in its own thread — tracking
+    never waits on it and uses the newest published :class:`TrackingReference`, and flow
+    arriving later than ``cfg.flow.budget_ms`` is skipped (the frame is tracked without
+    FlowNorm and counted as late).
+    """
 
     def __init__(
         self,
@@ -428,22 +464,42 @@ class System:
         height: int,
         flow_source: Any = None,
         sinks: Sink | None = None,
+        external_flow: bool = False,
     ) -> None:
+        """``external_flow``: every frame's flow comes as ``process(..., flow=...)`` (the
+        ground-truth oracle), from :attr:`flow_host_index` to the frame."""
         self.cfg = cfg
         self.K = np.asarray(K, np.float64)
         self.width, self.height = int(width), int(height)
         self.method = cfg.method
         self.flow_source = flow_source
-        if self.method in ("flownorm", "flowinit") and flow_source is None:
+        if self.method in ("flownorm", "flowinit") and flow_source is None and not external_flow:
             raise ValueError(f"method {self.method!r} needs a flow source")
+        self.realtime = cfg.system.mode == "realtime"
         self.sink = sinks or Sink()
-        self.tracker = CoarseTracker(cfg.tracker)
         self.mapper = Mapper(cfg.mapping, self.K, self.width, self.height, cfg.seed)
         self.shells: list[FrameShell] = []
         self.keyframes_all: list[Keyframe] = []  # every keyframe ever made (poses refined by BA)
         self.losses = 0
         self.init_failures = 0
+        self.flow_late = 0
+        self.mapping_skipped = 0
         self.visuals = False  # per-frame points/residuals/flow for a viewer (costs ~1 ms)
+        self.worker = None
+        if flow_source is not None:
+            from flownorm_vo.flow.worker import FlowWorker
+
+            budget = cfg.flow.budget_ms if self.realtime else 1e9
+            self.worker = FlowWorker(flow_source, budget_ms=budget)
+        self._ref: TrackingReference | None = None
+        self._ref_lock = threading.Lock()
+        self._jobs: queue.Queue[_MappingJob | None] = queue.Queue()
+        self._map_error: BaseException | None = None
+        self._map_thread: threading.Thread | None = None
+        if self.realtime:
+            self._map_thread = threading.Thread(target=self._mapping_loop, name="mapping",
+                                                daemon=True)
+            self._map_thread.start()
         self._reset_state(anchor=np.eye(4))
 
     # ---------------------------------------------------------------- state
@@ -453,45 +509,88 @@ class System:
         self._init_first: tuple[int, float, Pyramid, float | None] | None = None
         self._anchor = anchor
         self.mapper.window = []
+        self._ref = None
         self._last: FrameShell | None = None
         self._prelast: FrameShell | None = None
         self._last_rmse = 100.0  # DSO's lastCoarseRMSE start
         self._good_rmse = math.inf  # level-0 RMSE of the last tracked frame (loss test)
         self._frames_since_kf = 0
+        self._first_rmse = math.nan
+        self._ref_seen = -1
+        self._kf_pending = False  # realtime: a keyframe is queued but not yet published
 
     @property
-    def reference(self) -> Keyframe:
-        return self.mapper.window[-1]
+    def reference(self) -> TrackingReference:
+        """The tracking reference now in use (the newest published keyframe)."""
+        with self._ref_lock:
+            assert self._ref is not None
+            return self._ref
+
+    @property
+    def tracker(self) -> CoarseTracker:
+        return self.reference.tracker
+
+    @property
+    def flow_host_index(self) -> int | None:
+        """Frame the next frame's flow is wanted from: the reference keyframe, or the first
+        frame of the initialisation (None before any frame)."""
+        if self.initialized:
+            return self.reference.frame_index
+        return self._init_first[0] if self._init_first is not None else None
 
     # ---------------------------------------------------------------- frame loop
     def process(self, index: int, timestamp: float, image: np.ndarray,
                 exposure: float | None = None, flow: FlowField | None = None) -> FrameResult:
         """Process one frame; ``flow`` overrides the configured source (oracle runs)."""
+        self._raise_mapping_error()
         t0 = time.perf_counter()
         pyr = Pyramid(np.ascontiguousarray(image, np.float32), self.K)
         timings = {"pyramid": (time.perf_counter() - t0) * 1e3}
         if not self.initialized:
-            result = self._initialize(index, timestamp, image, pyr, exposure, timings)
+            result = self._initialize(index, timestamp, image, pyr, exposure, flow, timings)
         else:
             result = self._track(index, timestamp, image, pyr, exposure, flow, timings)
         result.timings_ms["frame"] = (time.perf_counter() - t0) * 1e3
         self.sink.on_frame(result)
         return result
 
-    def _initialize(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
-                    exposure: float | None, timings: dict[str, float]) -> FrameResult:
+    def _submit_flow(self, index: int, image: np.ndarray, reference: int | None) -> Any:
+        if self.worker is None:
+            return None
+        return self.worker.submit(index, image, reference)
+
+    def _wait_flow(self, fut: Any, timings: dict[str, float]) -> FlowField | None:
+        if fut is None or self.worker is None:
+            return None
         t0 = time.perf_counter()
+        late_before = self.worker.late
+        flow = self.worker.wait(fut)
+        timings["flow_wait"] = (time.perf_counter() - t0) * 1e3
+        if self.worker.late > late_before:
+            self.flow_late += 1
+        return flow
+
+    def _initialize(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
+                    exposure: float | None, flow: FlowField | None,
+                    timings: dict[str, float]) -> FrameResult:
+        t0 = time.perf_counter()
+        wants_flow = self.cfg.initializer.method == "flow"
         if self.initializer is None:
             self.initializer = Initializer(self.cfg.initializer, self.K, self.width, self.height)
             self.initializer.set_first(image, pyr)
             self._init_first = (index, timestamp, pyr, exposure)
+            self._submit_flow(index, image, None)
+            if self.worker is not None:
+                self.worker.promote(index)
             timings["init"] = (time.perf_counter() - t0) * 1e3
             # the first frame of a (re)initialisation sits at the anchor pose
             return FrameResult(index, timestamp, self._anchor.copy(), "init", timings_ms=timings)
-        flow = None
-        if self.cfg.initializer.method == "flow" and self.flow_source is not None:
-            flow = self.flow_source.predict(self.initializer.first_image, image)
-        res = self.initializer.add_frame(image, pyr, flow)
+        assert self._init_first is not None
+        first_index = self._init_first[0]
+        fut = self._submit_flow(index, image, first_index if wants_flow else None)
+        if wants_flow and flow is None:
+            flow = self.worker.wait(fut, 1e9) if fut is not None else None  # init never skips
+        res = self.initializer.add_frame(image, pyr, flow if wants_flow else None)
         timings["init"] = (time.perf_counter() - t0) * 1e3
         if res is None:
             return FrameResult(index, timestamp, None, "init", timings_ms=timings)
@@ -499,9 +598,11 @@ class System:
             self.init_failures += 1
             self.sink.on_reset(index, f"initialisation failed: {res.reason}")
             self._init_first = (index, timestamp, pyr, exposure)
+            if self.worker is not None:
+                self.worker.promote(index)
+                self.worker.evict(first_index)
             return FrameResult(index, timestamp, self._anchor.copy(), "init",
                                timings_ms=timings, extra={"init_failure": res.reason})
-        assert self._init_first is not None
         i0, t0s, pyr0, exp0 = self._init_first
         T_w_first = self._anchor.copy()
         T_w_second = T_w_first @ np.linalg.inv(res.T_second_first)
@@ -515,11 +616,13 @@ class System:
         self._insert_keyframe(kf0)
         kf1 = Keyframe(index, timestamp, pyr, T_w_second, aff1, self.mapper.new_immature(pyr))
         self._insert_keyframe(kf1)
+        if self.worker is not None:
+            self.worker.promote(index)
         self.initialized = True
         self._last = FrameShell(index, timestamp, T_w_second, aff1, exposure)
         self._prelast = FrameShell(i0, t0s, T_w_first, aff0, exp0)
         self.shells.append(self._last)
-        self._set_tracking_reference()
+        self._publish_reference()
         log.info("initialised on frames %d-%d (%s, rmse %.2f)", i0, index, res.method, res.rmse)
         return FrameResult(index, timestamp, T_w_second, "keyframe", rmse=res.rmse,
                            timings_ms=timings, extra={"initialized": True})
@@ -528,6 +631,8 @@ class System:
         gone = self.mapper.add_keyframe(kf)
         for g in gone:
             log.debug("keyframe %d left the window", g.frame_index)
+            if self.worker is not None:
+                self.worker.evict(g.frame_index)
             g.release()
         self.keyframes_all.append(kf)
         self.sink.on_keyframes(self.keyframe_records())
@@ -535,20 +640,37 @@ class System:
     def keyframe_records(self) -> list[KeyframeRecord]:
         """Every keyframe's latest pose (the BA refines those still in the window)."""
         return [KeyframeRecord(k.frame_index, k.timestamp, k.T_world_cam.copy())
-                for k in self.keyframes_all]
+                for k in list(self.keyframes_all)]
 
-    def _set_tracking_reference(self) -> None:
-        ref = self.reference
-        u, v, d = self.mapper.project_active_into(ref)
-        self.tracker.set_reference(ref.pyramid, u, v, d)
-        self._frames_since_kf = 0
+    def _publish_reference(self) -> None:
+        """Build the tracking reference of the newest keyframe and swap it in."""
+        kf = self.mapper.window[-1]
+        u, v, d = self.mapper.project_active_into(kf)
+        tracker = CoarseTracker(self.cfg.tracker)
+        tracker.set_reference(kf.pyramid, u, v, d)
+        ref = TrackingReference(kf, kf.T_world_cam.copy(), kf.affine.copy(), tracker,
+                                kf.frame_index)
+        with self._ref_lock:
+            self._ref = ref
 
+    # ---------------------------------------------------------------- tracking
     def _track(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
                exposure: float | None, flow: FlowField | None,
                timings: dict[str, float]) -> FrameResult:
         ref = self.reference
+        if ref.frame_index != self._ref_seen:  # a new keyframe was published
+            self._ref_seen = ref.frame_index
+            self._kf_pending = False
+            self._frames_since_kf = 0
+            self._first_rmse = math.nan
+            self._last_rmse = 100.0
+        fut = None
+        if flow is None and self.method in ("flownorm", "flowinit"):
+            fut = self._submit_flow(index, image, ref.frame_index)
+        elif self.worker is not None:
+            self._submit_flow(index, image, None)  # encoded once, in case it becomes a keyframe
         assert self._last is not None
-        T_last_ref = np.linalg.inv(self._last.T_world_cam) @ ref.T_world_cam
+        T_last_ref = np.linalg.inv(self._last.T_world_cam) @ ref.T_world_ref
         T_prelast_last = None
         if self._prelast is not None:
             T_prelast_last = np.linalg.inv(self._prelast.T_world_cam) @ self._last.T_world_cam
@@ -558,23 +680,22 @@ class System:
             alpha0 += math.log(exposure / self._last.exposure)
         aff0 = (alpha0, beta0)
 
-        t0 = time.perf_counter()
-        if flow is None and self.method in ("flownorm", "flowinit"):
-            flow = self.flow_source.predict(ref.pyramid.images[0], image)
-        timings["flow"] = (time.perf_counter() - t0) * 1e3
+        if fut is not None:
+            flow = self._wait_flow(fut, timings)
         use_flow = flow if self.method == "flownorm" else None
+        tracker = ref.tracker
         if self.method == "flowinit" and flow is not None:
             from flownorm_vo.flownorm import flowinit_from_field
 
-            pts = self.tracker.points[0]
+            pts = tracker.points[0]
             fi = flowinit_from_field(flow, pts[:, :2], pts[:, 2], self.K,
                                      (self.width, self.height), T_init=tries[0])
             if fi.success:
                 tries.insert(1, fi.T_target_host)
 
         t0 = time.perf_counter()
-        res: TrackResult = self.tracker.track(pyr, [(T, aff0) for T in tries], flow=use_flow,
-                                              reference_rmse=self._last_rmse)
+        res: TrackResult = tracker.track(pyr, [(T, aff0) for T in tries], flow=use_flow,
+                                         reference_rmse=self._last_rmse)
         timings["track"] = (time.perf_counter() - t0) * 1e3
         tc = self.cfg.tracking
         lost = (not res.success) or (not math.isfinite(res.rmse[0])) or not all(
@@ -586,7 +707,7 @@ class System:
         if lost:
             return self._lose(index, timestamp, image, pyr, exposure, timings)
 
-        T_world_cam = ref.T_world_cam @ np.linalg.inv(res.T_target_host)
+        T_world_cam = ref.T_world_ref @ np.linalg.inv(res.T_target_host)
         affine = compose_affine(ref.affine, float(res.affine[0]), float(res.affine[1]))
         shell = FrameShell(index, timestamp, T_world_cam, affine, exposure)
         self.shells.append(shell)
@@ -594,38 +715,80 @@ class System:
         self._last_rmse = float(res.achieved_rmse[0])
         self._good_rmse = float(res.rmse[0])
         self._frames_since_kf += 1
-        if not math.isfinite(ref.first_rmse):
-            ref.first_rmse = float(res.rmse[0])
+        if not math.isfinite(self._first_rmse):
+            self._first_rmse = float(res.rmse[0])
 
+        # DSO's brightness term uses the full host→target transfer, exposure included
         is_kf, why = needs_keyframe(
             self.cfg.keyframes, self.width, self.height, res.flow_t, res.flow_r, res.flow_rt,
-            float(res.affine[0]) - (math.log(exposure / ref_exp(ref, self.shells))
-                                    if exposure and ref_exp(ref, self.shells) else 0.0),
-            float(res.rmse[0]), ref.first_rmse, self._frames_since_kf,
+            float(res.affine[0]), float(res.rmse[0]), self._first_rmse, self._frames_since_kf,
         )
-        t0 = time.perf_counter()
-        self.mapper.trace_all(pyr, T_world_cam, affine)
+        if is_kf and self._kf_pending:
+            is_kf, why = False, ""  # as DSO: no new keyframe until the last one is mapped
         if is_kf:
-            kf = Keyframe(index, timestamp, pyr, T_world_cam, affine,
-                          self.mapper.new_immature(pyr))
-            self._insert_keyframe(kf)
-            self.mapper.prune_out_of_view(kf)
-            self.mapper.activate(kf)
-            self.mapper.optimize()
-            self._set_tracking_reference()
-            self._last_rmse = 100.0
+            self._kf_pending = self.realtime
+            if self.worker is not None:
+                self.worker.promote(index)
+        job = _MappingJob(pyr, T_world_cam, affine, is_kf, index, timestamp, exposure)
+        t0 = time.perf_counter()
+        if self.realtime:
+            self._jobs.put(job)
+        else:
+            self._map(job)
         timings["mapping"] = (time.perf_counter() - t0) * 1e3
         extra: dict[str, Any] = {"keyframe_reason": why, "trial": res.trial_index,
                                  "trials_run": res.trials_run}
         if self.visuals:
-            extra.update(self._visuals(res, pyr, ref, flow, use_flow is not None))
+            extra.update(self._visuals(res, pyr, tracker, flow, use_flow is not None))
         return FrameResult(
             index, timestamp, T_world_cam, "keyframe" if is_kf else "tracked",
             rmse=float(res.rmse[0]), inlier_ratio=float(res.inlier_fraction),
             timings_ms=timings, flow_used=bool(res.flownorm_used), extra=extra,
         )
 
-    def _visuals(self, res: TrackResult, pyr: Pyramid, ref: Keyframe,
+    # ---------------------------------------------------------------- mapping
+    def _map(self, job: _MappingJob) -> None:
+        """Refine immature points with a tracked frame; make it a keyframe if asked."""
+        self.mapper.trace_all(job.pyramid, job.T_world_cam, job.affine)
+        if not job.is_keyframe:
+            return
+        kf = Keyframe(job.index, job.timestamp, job.pyramid, job.T_world_cam, job.affine,
+                      self.mapper.new_immature(job.pyramid))
+        self._insert_keyframe(kf)
+        self.mapper.prune_out_of_view(kf)
+        self.mapper.activate(kf)
+        self.mapper.optimize()
+        self._publish_reference()
+
+    def _mapping_loop(self) -> None:
+        """Mapping thread: keyframes always, of the other frames only the newest waiting."""
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                self._jobs.task_done()
+                return
+            try:
+                if not job.is_keyframe and not self._jobs.empty():
+                    self.mapping_skipped += 1  # a newer frame waits: trace with that one
+                else:
+                    self._map(job)
+            except BaseException as exc:  # surfaces in the tracking thread
+                self._map_error = exc
+            finally:
+                self._jobs.task_done()
+
+    def _drain(self) -> None:
+        """Wait until the mapping thread has handled every queued frame."""
+        if self.realtime:
+            self._jobs.join()
+        self._raise_mapping_error()
+
+    def _raise_mapping_error(self) -> None:
+        if self._map_error is not None:
+            exc, self._map_error = self._map_error, None
+            raise exc
+
+    def _visuals(self, res: TrackResult, pyr: Pyramid, tracker: CoarseTracker,
                  flow: FlowField | None, flownorm: bool) -> dict[str, Any]:
         """Tracked points, their residuals and FlowNorm factors for the viewer (level 0 / the
         coarsest FlowNorm level), evaluated at the final pose."""
@@ -635,7 +798,7 @@ class System:
         out: dict[str, Any] = {"image": pyr.images[0]}
         a, b = math.exp(float(res.affine[0])), float(res.affine[1])
         for lvl in (0, pyr.n_levels - 1):
-            pts = self.tracker.points[lvl]
+            pts = tracker.points[lvl]
             if len(pts) == 0:
                 continue
             Kl = pyr.K[lvl]
@@ -666,31 +829,39 @@ class System:
     def _lose(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
               exposure: float | None, timings: dict[str, float]) -> FrameResult:
         """Tracking lost: report it, drop the window, restart initialisation here."""
+        self._drain()
         self.losses += 1
         anchor = self._last.T_world_cam.copy() if self._last is not None else np.eye(4)
         for kf in self.mapper.window:
             self.mapper.map_points.append(self.mapper._world(kf))
+            if self.worker is not None:
+                self.worker.evict(kf.frame_index)
             kf.release()
         self.sink.on_reset(index, "tracking lost")
         log.warning("frame %d: tracking lost; re-initialising", index)
         self._reset_state(anchor)
-        self._initialize(index, timestamp, image, pyr, exposure, timings)
+        self._initialize(index, timestamp, image, pyr, exposure, None, timings)
         return FrameResult(index, timestamp, None, "lost", timings_ms=timings)
 
     def finish(self, status: str = "finished", error: str | None = None) -> dict[str, Any]:
-        """Final outputs (keyframes, map) to the sinks; returns the run's counters."""
+        """Stop the threads, give the final keyframes and map to the sinks; return counters."""
+        map_error = None
+        if self._map_thread is not None:
+            self._jobs.put(None)
+            self._map_thread.join(timeout=120.0)
+            self._map_thread = None
+            map_error, self._map_error = self._map_error, None
+        if self.worker is not None:
+            self.worker.close()
+        if map_error is not None and status == "finished":
+            status, error = "failed", f"mapping thread: {type(map_error).__name__}: {map_error}"
         self.sink.on_keyframes(self.keyframe_records(), self.mapper.world_points(), final=True)
         self.sink.close(status, error)
         return {
             "keyframes": len(self.keyframes_all),
             "losses": self.losses,
             "init_failures": self.init_failures,
+            "flow_late": self.flow_late,
+            "mapping_skipped": self.mapping_skipped,
+            "mode": self.cfg.system.mode,
         }
-
-
-def ref_exp(ref: Keyframe, shells: list[FrameShell]) -> float | None:
-    """Exposure of a keyframe's frame (None when unknown)."""
-    for s in reversed(shells):
-        if s.frame_index == ref.frame_index:
-            return s.exposure
-    return None

@@ -88,3 +88,24 @@ def test_trial_ladder_is_dsos() -> None:
     np.testing.assert_allclose(tries[4], np.eye(4))  # back at the keyframe
     angles = [np.degrees(np.arccos((np.trace(T[:3, :3]) - 1) / 2)) for T in tries[5:]]
     assert np.allclose(sorted(angles)[:6], 2.29, atol=0.01)
+
+
+def test_realtime_mode_maps_in_its_own_thread(small_sequence: Path, tmp_path: Path) -> None:
+    s = _run(small_sequence, tmp_path, "method=flownorm", "system.mode=realtime",
+             "flow.budget_ms=1000")
+    assert s["status"] == "finished" and s["mode"] == "realtime"
+    # thread timing decides which keyframe each frame is tracked against, so this run is not
+    # reproducible; measured 0-1 losses and 0.2-0.4 % ATE over repeated runs on 2 busy cores
+    assert s["losses"] <= 1
+    assert s["metrics"]["ate_percent"] < 2.0
+    # the tracking thread only queues mapping work
+    assert s["timing_ms_per_frame"]["mapping"] < 2.0
+    assert s["keyframes"] < s["frames"] / 2
+
+
+def test_late_flow_is_skipped_and_counted(small_sequence: Path, tmp_path: Path) -> None:
+    s = _run(small_sequence, tmp_path, "method=flownorm", "system.mode=realtime",
+             "flow.budget_ms=0", "dataset.max_frames=40")
+    assert s["status"] == "finished"
+    assert s["flow_late"] > 0
+    assert s["frames_with_flow"] < s["frames_tracked"]
