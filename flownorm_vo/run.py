@@ -31,9 +31,11 @@ def make_flow_source(cfg: Config) -> Any:
         return DisFlowSource(preset=fc.dis_preset, working_size=(fc.dis_width, fc.dis_height),
                              sigma=fc.sigma)
     if fc.source == "network":
-        from flownorm_vo.flow.network_source import NetworkFlowSource
+        from flownorm_vo.flow import network_source
 
-        return NetworkFlowSource(sigma=fc.sigma)
+        # looked up now (not at import) so a `flow.weights` key or a patched default applies
+        weights = getattr(fc, "weights", None) or network_source.DEFAULT_WEIGHTS
+        return network_source.NetworkFlowSource(weights=weights, sigma=fc.sigma)
     return None
 
 
@@ -103,9 +105,8 @@ def run_sequence(
     files = RunFolderSink(out, save_points=cfg.output.save_points)
     sinks = [files, ProgressSink(total=len(ds), enabled=progress), *(extra_sinks or [])]
     group = SinkGroup(sinks)
-    system = System(cfg, ds.K, ds.width, ds.height,
-                    flow_source=flow_source or (_OracleShim(oracle) if oracle else None),
-                    sinks=group)
+    system = System(cfg, ds.K, ds.width, ds.height, flow_source=flow_source, sinks=group,
+                    external_flow=oracle is not None)
     system.visuals = any(type(sk).__name__ == "RerunSink" for sk in sinks)
     group.on_start({
         "dataset": str(path), "layout": ds.layout, "frames_total": len(ds),
@@ -114,12 +115,15 @@ def run_sequence(
         "ground_truth": ds.ground_truth,
     })
     status, error = "finished", None
+    done = 0  # selected frames fully processed; ds.indices[done] is the one in hand
     try:
         for rec in ds:
             flow = None
-            if oracle is not None and system.initialized:
-                flow = oracle.flow(system.reference.frame_index, rec.index)
+            host = system.flow_host_index
+            if oracle is not None and host is not None:
+                flow = oracle.flow(host, rec.index)
             system.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms, flow=flow)
+            done += 1
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted by the user"
         raise
@@ -130,6 +134,9 @@ def run_sequence(
         status, error = "failed", f"{type(exc).__name__}: {exc}"
         raise
     finally:
+        if status != "finished" and done < len(ds):
+            # where the run stopped: full-sequence index of the frame being loaded/processed
+            files.summary["stopped_at_frame"] = int(ds.indices[done])
         counters = system.finish(status, error)
         if hasattr(ds, "close"):
             ds.close()
@@ -139,17 +146,6 @@ def run_sequence(
         summary["metrics"] = _score(out, ds, cfg)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_plain))
     return summary
-
-
-class _OracleShim:
-    """Lets the initializer's flow path use the oracle (host = its first frame)."""
-
-    def __init__(self, oracle: SequenceOracleFlow) -> None:
-        self.oracle = oracle
-        self.sigma = oracle.sigma
-
-    def predict(self, host: np.ndarray, target: np.ndarray) -> Any:
-        raise ConfigError("flow.source=oracle is only available through the run loop")
 
 
 def _make_oracle(root: Path, ds: Any, cfg: Config) -> SequenceOracleFlow:
