@@ -1,5 +1,7 @@
 # flownorm-vo defaults (mirrors flownorm_vo/config.py; a preset need only name what it changes)
 method: flownorm
+system:
+  mode: deterministic
 dataset:
   start: 0
   end: null
@@ -13,6 +15,7 @@ flow:
   dis_width: 320
   dis_height: 240
   sigma: null
+  weights: null
   oracle_sigma: 0.5
   budget_ms: 30.0
 tracker:

@@ -79,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("trajectory", help="estimated trajectory (TUM format) or a run folder")
     p.add_argument("--gt", required=True, help="ground-truth trajectory (TUM format)")
     p.add_argument("--json", dest="json_out", metavar="FILE", help="also write the metrics as JSON")
+    p.add_argument("--plots", metavar="DIR", help="write trajectory and error plots (PNG) to "
+                   "DIR (default: into the run folder when given one)")
     _add_config_args(p)
 
     p = sub.add_parser("experiment", help="run an experiment spec (pair benchmark or skip sweep)")

@@ -143,7 +143,10 @@ def evaluate_files(est_path: str, gt_path: str, cfg: Config) -> dict[str, Any]:
     ev = cfg.evaluation
     out: dict[str, Any] = {"estimate": str(est_path), "ground_truth": str(gt_path)}
     out["frames_estimated"] = len(est)
-    res = ate(est, gt_valid, align=ev.align, max_diff=ev.max_time_diff)
+    try:
+        res = ate(est, gt_valid, align=ev.align, max_diff=ev.max_time_diff)
+    except ValueError as exc:  # too few poses associate: the files do not belong together
+        raise InputError(est_path, f"cannot be scored against {gt_path}: {exc}") from None
     length = trajectory_length(gt_valid)
     out["ate_rmse"] = res.rmse
     out["ate_matched"] = res.n
@@ -164,15 +167,54 @@ def evaluate_files(est_path: str, gt_path: str, cfg: Config) -> dict[str, Any]:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    """Print (and optionally save) the metrics of one trajectory."""
-    metrics = evaluate_files(args.trajectory, args.gt, _load(args))
+    """Print (and optionally save) the metrics of one trajectory, and write its plots.
+
+    Plots go to ``--plots DIR``, or into the run folder when given one; without matplotlib
+    an explicit ``--plots`` is an error, the run-folder default only a warning.
+    """
+    cfg = _load(args)
+    metrics = evaluate_files(args.trajectory, args.gt, cfg)
     width = max(len(k) for k in metrics)
     for k, v in metrics.items():
         text = f"{v:.6g}" if isinstance(v, float) else str(v)
         print(f"{k:<{width}}  {text}")
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(metrics, indent=2, default=float))
+    plots_dir = getattr(args, "plots", None)
+    explicit = plots_dir is not None
+    if not explicit and Path(args.trajectory).is_dir():
+        plots_dir = args.trajectory
+    if plots_dir is not None:
+        _write_plots(args.trajectory, args.gt, Path(plots_dir), cfg, explicit)
     return 0
+
+
+def _write_plots(est_path: str, gt_path: str, out_dir: Path, cfg: Config,
+                 explicit: bool) -> None:
+    import numpy as np
+
+    from flownorm_vo.errors import FlownormError
+    from flownorm_vo.evaluation.plots import require_pyplot, write_eval_plots
+    from flownorm_vo.trajectory import read_tum
+
+    try:
+        require_pyplot()
+    except FlownormError as exc:
+        if explicit:
+            raise
+        print(f"flownorm-vo: warning: no plots: {exc}", file=sys.stderr)
+        return
+    est = _read_estimate(est_path)
+    gt = read_tum(gt_path)
+    gt = gt.subset(np.flatnonzero(gt.valid_mask()))
+    ev = cfg.evaluation
+    title = Path(est_path).name
+    try:
+        paths = write_eval_plots(est, gt, out_dir, align=ev.align,
+                                 max_diff=ev.max_time_diff, title=title)
+    except ValueError as exc:
+        raise InputError(est_path, f"cannot be plotted against {gt_path}: {exc}") from None
+    print("plots: " + ", ".join(str(p) for p in paths))
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -145,6 +145,9 @@ class FlowConfig:
     dis_width: int = option(320, "DIS working width (pixels)", low=16)
     dis_height: int = option(240, "DIS working height (pixels)", low=16)
     sigma: float | None = option(None, "override the source's σ (pixels of its grid)", low=0.0)
+    weights: str | None = option(
+        None, "flow-network weights file (default: the shipped flownorm_vo/flow/weights)"
+    )
     oracle_sigma: float = option(0.5, "σ of the ground-truth oracle flow", low=0.0)
     budget_ms: float = option(30.0, "longest wait for flow in real-time mode", low=0.0)
 

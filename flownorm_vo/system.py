@@ -276,8 +276,10 @@ class Mapper:
 
     # ---------------------------------------------------------------- updates
     def new_immature(self, pyr: Pyramid) -> ImmaturePoints:
-        dx = [pyr.img3[lvl][:, :, 1] for lvl in range(3)]
-        dy = [pyr.img3[lvl][:, :, 2] for lvl in range(3)]
+        # the selector looks at levels 0-2; tiny images with fewer levels reuse the coarsest
+        levels = [min(lvl, pyr.n_levels - 1) for lvl in range(3)]
+        dx = [pyr.img3[lvl][:, :, 1] for lvl in levels]
+        dy = [pyr.img3[lvl][:, :, 2] for lvl in levels]
         mask = self.selector.select(dx, dy, self.cfg.immature_density)
         return ImmaturePoints.from_selection(pyr.images[0], dx[0], dy[0], mask)
 
@@ -382,6 +384,8 @@ class Mapper:
         gone: list[Keyframe] = []
         while len(self.window) > self.cfg.max_keyframes:
             victim = self._choose_marginalized()
+            if getattr(self, "_ba", None) is not None:  # fold it into the BA's prior
+                self._ba.marginalize_frame(self.window, victim)
             self.window.remove(victim)
             gone.append(victim)
             self.map_points.append(self._world(victim))

@@ -3,7 +3,8 @@
 ``trajectory.txt`` gets one line per tracked frame the moment it is tracked (flushed),
 so a crash or Ctrl-C keeps everything up to that frame. ``keyframes.txt``,
 ``points.ply`` and ``summary.json`` are rewritten when the window changes and at the
-end; the summary always says how and where the run stopped.
+end; the summary always says how and where the run stopped. ``points.ply`` is coloured by
+height (blue low → red high) so that it reads at a glance in MeshLab / CloudCompare.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from flownorm_vo.output.base import FrameResult, KeyframeRecord, Sink
+from flownorm_vo.output.flowviz import scalar_to_color
 from flownorm_vo.trajectory import Trajectory, TrajectoryWriter, write_tum
 
 
@@ -39,8 +41,9 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
     Path(path).write_bytes(("\n".join(header) + "\n").encode("ascii") + body)
 
 
-def read_ply_points(path: str | Path) -> np.ndarray:
-    """Read back the (N, 3) positions of a PLY written by :func:`write_ply`."""
+def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read back a PLY written by :func:`write_ply`: ((N, 3) float32 points, (N, 3) uint8
+    colours or None)."""
     data = Path(path).read_bytes()
     end = data.index(b"end_header\n") + len(b"end_header\n")
     header = data[:end].decode("ascii").splitlines()
@@ -48,8 +51,31 @@ def read_ply_points(path: str | Path) -> np.ndarray:
     has_color = any("red" in h for h in header)
     if has_color:
         dtype = np.dtype([("p", "<f4", 3), ("c", "u1", 3)])
-        return np.frombuffer(data[end:], dtype=dtype, count=n)["p"].copy()
-    return np.frombuffer(data[end:], dtype="<f4", count=3 * n).reshape(n, 3).copy()
+        rec = np.frombuffer(data[end:], dtype=dtype, count=n)
+        return rec["p"].copy(), rec["c"].copy()
+    return np.frombuffer(data[end:], dtype="<f4", count=3 * n).reshape(n, 3).copy(), None
+
+
+def read_ply_points(path: str | Path) -> np.ndarray:
+    """Read back the (N, 3) positions of a PLY written by :func:`write_ply`."""
+    return read_ply(path)[0]
+
+
+def height_colors(points_world: np.ndarray) -> np.ndarray:
+    """(N, 3) world points → (N, 3) uint8 RGB by height, blue (low) → red (high).
+
+    Convention: the VO world is the first camera's frame (x right, y down, z forward), so
+    height is −y; the colour range spans the 2nd..98th percentile (robust to outliers).
+    """
+    pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    if not len(pts):
+        return np.zeros((0, 3), np.uint8)
+    h = -pts[:, 1]
+    finite = h[np.isfinite(h)]
+    if not finite.size:
+        return np.full((len(pts), 3), 128, np.uint8)
+    lo, hi = np.percentile(finite, [2.0, 98.0])
+    return scalar_to_color(h, float(lo), float(hi), "rainbow")
 
 
 class RunFolderSink(Sink):
@@ -107,7 +133,9 @@ class RunFolderSink(Sink):
             )
             write_tum(self.out_dir / "keyframes.txt", traj)
         if final and self.save_points and points_world is not None and len(points_world):
-            write_ply(self.out_dir / "points.ply", points_world)
+            pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
+            write_ply(self.out_dir / "points.ply", pts, height_colors(pts))
 
     def on_reset(self, frame_index: int, reason: str) -> None:
         self.summary["resets"].append({"frame": frame_index, "reason": reason})
