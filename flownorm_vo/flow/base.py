@@ -187,7 +187,9 @@ class FlowField:
         u, v: (N,) host coordinates in level-``level`` pixels of an image whose level-0
         size is ``image_size = (W0, H0)``. Returns (u°, v°), (N,) float64, same level.
         Convention: DSO pixel centres (module docstring); F bilinearly sampled,
-        border-clamped.
+        border-clamped. Where the field marks the nearest flow pixel invalid (``valid``:
+        occluded or unknown), the position is NaN: there is no flow to compare with, and
+        FlowNorm leaves such residuals alone (s = 1) instead of trusting a filled-in vector.
         """
         w0, h0 = image_size
         su, sv = self._scales(level, image_size)
@@ -200,6 +202,10 @@ class FlowField:
         uf = (u0 + 0.5) * (self.width / w0) - 0.5
         vf = (v0 + 0.5) * (self.height / h0) - 0.5
         vec = sample_flow_bilinear(self.flow, uf, vf)
+        if self.valid is not None:
+            iu = np.clip(np.rint(uf), 0, self.width - 1).astype(np.int64)
+            iv = np.clip(np.rint(vf), 0, self.height - 1).astype(np.int64)
+            vec[~self.valid[iv, iu]] = np.nan
         return (u + (vec[:, 0] * su).reshape(shape), v + (vec[:, 1] * sv).reshape(shape))
 
     def sigma_at_level(self, level: int, image_size: tuple[int, int]) -> float:
