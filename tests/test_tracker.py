@@ -213,3 +213,34 @@ def test_flownorm_with_a_flowfield_at_network_resolution(scene) -> None:
     assert res.success and res.flownorm_used
     et, er = pose_error(res.T_target_host, T)
     assert et < 0.002 and er < 0.1
+
+
+def test_invalid_flow_leaves_residuals_alone(scene) -> None:
+    """Filled-in vectors the source marks invalid must not steer FlowNorm (regression: a
+    start at the true pose ran away in brightness when occluded flow was filled)."""
+    from flownorm_vo.flow.base import FlowField
+    from flownorm_vo.flow.oracle import flow_from_homography
+
+    T = pose((0.05, 0.0, 0.0), (0.0, 2.0, 0.0))
+    tgt = target(scene, T)
+    Kinv = np.linalg.inv(K640)
+    H = K640 @ (T[:3, :3] + np.outer(T[:3, 3], PLANE_N) / PLANE_D) @ Kinv
+    flow, valid = flow_from_homography(H, 640, 480)
+    rng = np.random.default_rng(3)
+    valid = valid.copy()
+    valid[:, :320] = False  # half the field "occluded" ...
+    flow = flow.copy()
+    flow[~valid] = rng.normal(0.0, 40.0, size=(int((~valid).sum()), 2))  # ... and filled badly
+    field = FlowField(flow=flow.astype(np.float32), sigma=0.5, source="test", valid=valid)
+    tr = make_tracker(scene)
+    plain = tr.track(tgt, [(T, ZERO_AFF)])
+    fn = tr.track(tgt, [(T, ZERO_AFF)], flow=field)
+    assert plain.success and fn.success
+    np.testing.assert_allclose(fn.affine, plain.affine, atol=0.02)
+    assert pose_error(fn.T_target_host, T)[1] < 0.05
+    # the same garbage marked valid does pull the solution around: the mask matters
+    bad = FlowField(flow=flow.astype(np.float32), sigma=0.5, source="test")
+    us, vs = bad.positions_at_level(tr.points[3][:, 0], tr.points[3][:, 1], 3, (640, 480))
+    assert np.isfinite(us).all() and np.isfinite(vs).all()
+    us2, _ = field.positions_at_level(tr.points[3][:, 0], tr.points[3][:, 1], 3, (640, 480))
+    assert np.isnan(us2).mean() > 0.3
