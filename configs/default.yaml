@@ -115,6 +115,8 @@ mapping:
   ba_affine_prior_b: 100000.0
   ba_min_good: 1
   ba_lambda: 0.01
+  ba_marginalize: true
+  ba_marg_weight: 0.25
 evaluation:
   align: sim3
   max_time_diff: 0.01

@@ -132,6 +132,10 @@ class MappingConfig:
     ba_affine_prior_b: float = option(1e5, "prior weight pulling each keyframe's B", low=0.0)
     ba_min_good: int = option(1, "fewest good residuals a point needs to stay", low=0)
     ba_lambda: float = option(1e-2, "starting LM damping of the BA", low=0.0)
+    ba_marginalize: bool = option(
+        True, "fold keyframes leaving the window into a prior (first-estimate Jacobians)"
+    )
+    ba_marg_weight: float = option(0.25, "weight of marginalised residuals (DSO 0.5²)", low=0.0)
 
 
 @dataclass

@@ -6,10 +6,20 @@ on points — DSO's ``solveSystemF``), eliminate the points (Schur complement), 
 8F×8F frame system, back-substitute the points, and evaluate the energy at the trial state.
 The step is accepted only if the total energy decreases (λ ×0.25), else λ ×10 and retry.
 
-Gauge (7 DoF + 2 brightness): the anchor keyframe (the oldest in the window) keeps its 8
-parameters fixed, which removes pose and brightness gauges; the remaining scale freedom
-(scaling the world about the anchor camera centre) is removed with a stiff prior on the
-step along its null vector ``n_f = (R_f c_anchor + t_f, 0, 0, 0, 0, 0)``.
+Gauge (7 DoF + 2 brightness), ``gauge="anchor"`` (no prior): the anchor keyframe (the
+oldest in the window) keeps its 8 parameters fixed, which removes pose and brightness
+gauges; the remaining scale freedom (scaling the world about the anchor camera centre) is
+removed with a stiff prior on the step along its null vector
+``n_f = (R_f c_anchor + t_f, 0, 0, 0, 0, 0)``. ``gauge="nullspace"`` (with a marginalisation
+prior, which carries information on the oldest keyframe too): no frame is fixed; a weak
+prior ``w·QQᵀ`` on the orthonormalised 7 gauge directions Q (SE(3) + scale, see
+:func:`.marginalize.gauge_null_space`) makes the system regular, and the frame step is
+orthogonalised against Q (DSO's ORTHOGONALIZE_X) before the points are back-substituted.
+Brightness stays held by the affine priors.
+
+Marginalisation prior (:mod:`.marginalize`): ``H_M`` is added to the frame block and
+``H_M Δ + b_M`` (Δ = state − x0 in the tangent space at x0, FEJ) to the gradient; its energy
+``Δᵀ H_M Δ + 2 b_Mᵀ Δ`` counts in the accept/reject test.
 """
 
 from __future__ import annotations
@@ -22,6 +32,13 @@ from typing import Any
 import numpy as np
 
 from flownorm_vo.backend.linearize import NF, relative_pieces
+from flownorm_vo.backend.marginalize import (
+    MarginalPrior,
+    PriorTerm,
+    gauge_null_space,
+    marginalize_into_prior,
+    sub_problem,
+)
 from flownorm_vo.backend.schur import accumulate_frames, back_substitute, schur_complement
 from flownorm_vo.backend.window import (
     BASettings,
@@ -72,18 +89,29 @@ def solve_step(
     affine_prior: tuple[float, float],
     scale_gauge: bool = True,
     scale_weight: float | None = None,
+    marg_prior: PriorTerm | None = None,
+    gauge: str = "anchor",
+    gauge_weight: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Damped Gauss–Newton step ``(x_F (8F,), x_d (N,))`` via the point Schur complement.
 
-    ``scale_weight`` of the scale-gauge prior ``w·n nᵀ`` defaults to 10³·max|diag| of the
-    reduced system (stiff against the data, which is flat along n).
+    ``gauge`` "anchor": anchor fixed + scale prior, whose ``scale_weight`` (``w·n nᵀ``)
+    defaults to 10³·max|diag| of the reduced system (stiff against the data, which is flat
+    along n). "nullspace": weak prior ``gauge_weight·mean(pose diag)·QQᵀ`` on the gauge
+    directions and the step orthogonalised against them. ``marg_prior`` adds the
+    marginalisation prior (Hessian and gradient at the current state).
     """
     H, b, M = frame_system(prob, lin, affine_prior)
+    if marg_prior is not None:
+        H += marg_prior.H
+        b += marg_prior.gradient(prob.T_cw, prob.aff)
     H_dd = lin.H_dd * (1.0 + lam)
     S, s = schur_complement(prob.host, lin.state, lin.H_fd, H_dd, lin.b_d, M)
     A = H - S
     r = -(b - s)
     A[np.diag_indices_from(A)] += lam * np.diag(H)
+    if gauge == "nullspace":
+        return _solve_nullspace_gauge(prob, lin, A, r, H_dd, M, gauge_weight)
     a = prob.anchor
     fixed = np.arange(NF * a, NF * a + NF)
     if scale_gauge and prob.n_frames > 1:
@@ -103,6 +131,37 @@ def solve_step(
         x_F = np.linalg.solve(A, r)
     except np.linalg.LinAlgError:
         x_F = np.linalg.lstsq(A, r, rcond=None)[0]
+    x_d = back_substitute(x_F, prob.host, lin.state, lin.H_fd, H_dd, lin.b_d, M)
+    return x_F, x_d
+
+
+def _solve_nullspace_gauge(
+    prob: WindowProblem, lin: Linearization, A: np.ndarray, r: np.ndarray, H_dd: np.ndarray,
+    M: np.ndarray, gauge_weight: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frame solve with the weak gauge prior and the orthogonalised step (see module doc)."""
+    # frames without any residual (empty rows) get an identity block: zero step
+    empty = np.abs(A).sum(1) == 0.0
+    N = gauge_null_space(prob.T_cw)
+    N[empty] = 0.0
+    U, sv, _ = np.linalg.svd(N, full_matrices=False)
+    Q = U[:, sv > 1e-9 * max(float(sv[0]), 1e-300)] if sv.size else U[:, :0]
+    pose = np.ones(A.shape[0], bool)
+    pose[6::NF] = False
+    pose[7::NF] = False
+    d = np.abs(np.diag(A))[pose & ~empty]
+    w = gauge_weight * (float(d.mean()) if d.size and d.mean() > 0 else 1.0)
+    A = A + w * (Q @ Q.T)
+    A[empty, :] = 0.0
+    A[:, empty] = 0.0
+    A[empty, empty] = 1.0
+    r = r.copy()
+    r[empty] = 0.0
+    try:
+        x_F = np.linalg.solve(A, r)
+    except np.linalg.LinAlgError:
+        x_F = np.linalg.lstsq(A, r, rcond=None)[0]
+    x_F -= Q @ (Q.T @ x_F)
     x_d = back_substitute(x_F, prob.host, lin.state, lin.H_fd, H_dd, lin.b_d, M)
     return x_F, x_d
 
@@ -149,13 +208,23 @@ def _rmse(lin: Linearization) -> float:
 
 
 def optimize_problem(prob: WindowProblem, settings: BASettings,
-                     lin: Linearization | None = None) -> tuple[OptimizeResult, Linearization]:
+                     lin: Linearization | None = None,
+                     marg_prior: PriorTerm | None = None) -> tuple[OptimizeResult, Linearization]:
     """LM on ``prob`` in place (its T_cw, aff, idepth are updated); returns the result and
-    the linearisation at the final state."""
+    the linearisation at the final state. ``marg_prior``: the marginalisation prior on the
+    window's frames (its energy counts in the energies reported and compared)."""
     prior = (settings.affine_prior_a, settings.affine_prior_b)
     if lin is None:
         lin = linearize(prob, settings.huber, True, affine_prior=prior)
-    e0 = lin.total_energy
+    has_prior = marg_prior is not None and marg_prior.slots.size > 0
+    gauge = settings.gauge_mode(has_prior)
+    mp = marg_prior if has_prior else None
+
+    def e_prior(T: np.ndarray, aff: np.ndarray) -> float:
+        return mp.energy(T, aff) if mp is not None else 0.0
+
+    e_cur = lin.total_energy + e_prior(prob.T_cw, prob.aff)
+    e0 = e_cur
     rmse0 = _rmse(lin)
     lam = settings.lambda_init
     accepted = 0
@@ -163,7 +232,8 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
     t_solve = t_lin = 0.0
     for it in range(1, settings.iterations + 1):  # noqa: B007
         t0 = time.perf_counter()
-        x_F, x_d = solve_step(prob, lin, lam, prior, settings.scale_gauge)
+        x_F, x_d = solve_step(prob, lin, lam, prior, settings.scale_gauge,
+                              marg_prior=mp, gauge=gauge)
         if not (np.isfinite(x_F).all() and np.isfinite(x_d).all()):
             lam *= 10.0  # a singular system: damp harder (counts as a rejected step)
             continue
@@ -173,10 +243,12 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
         t2 = time.perf_counter()
         t_solve += t1 - t0
         t_lin += t2 - t1
-        if trial.total_energy < lin.total_energy:
-            rel = (lin.total_energy - trial.total_energy) / max(lin.total_energy, 1e-12)
+        e_trial = trial.total_energy + e_prior(T, aff)
+        if e_trial < e_cur:
+            rel = (e_cur - e_trial) / max(abs(e_cur), 1e-12)
             prob.T_cw, prob.aff, prob.idepth = T, aff, d
             lin = trial
+            e_cur = e_trial
             accepted += 1
             lam *= 0.25
             if rel < 1e-4:
@@ -185,7 +257,7 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
             lam *= 10.0
             if lam > 1e6:
                 break
-    res = OptimizeResult(it, accepted, e0, lin.total_energy, rmse0, _rmse(lin),
+    res = OptimizeResult(it, accepted, e0, e_cur, rmse0, _rmse(lin),
                          prob.n_points, int((lin.state == 3).sum()),
                          times_ms={"solve": 1e3 * t_solve, "linearize": 1e3 * t_lin})
     return res, lin
@@ -195,8 +267,9 @@ class WindowBA:
     """The mapper's bundle adjustment: bookkeeping across keyframes + one call per keyframe.
 
     Keeps per keyframe (by ``frame_index``) its outlier threshold and the affine prior mean
-    (the tracked (A, B) when it first entered the BA). The window just drops keyframes that
-    leave (no marginalisation prior yet).
+    (the tracked (A, B) when it first entered the BA), and the marginalisation prior
+    (:class:`.marginalize.MarginalPrior`) that keyframes leaving the window fold into
+    (:meth:`marginalize_frame`, when ``settings.marginalize``).
     """
 
     def __init__(self, cfg: Any, K: np.ndarray) -> None:
@@ -204,7 +277,67 @@ class WindowBA:
         self.K = np.asarray(K, np.float64)
         self.energy_th: dict[int, float] = {}
         self.aff_prior: dict[int, np.ndarray] = {}
+        self.prior = MarginalPrior.empty()
         self.last: OptimizeResult | None = None
+        self.last_marg_ms: float = 0.0
+        # the last optimised problem (frame ids, problem, surviving points): the next
+        # marginalisation reuses its host patterns and stacked images when nothing changed
+        self._last_problem: tuple[list[int], WindowProblem, np.ndarray] | None = None
+
+    def _problem_for(self, frames: list[Any]) -> WindowProblem:
+        """The window problem of ``frames`` at their current state: the cached one of the
+        last optimisation when it still matches them (ids, poses, points), else built."""
+        ids = [kf.frame_index for kf in frames]
+        cached, self._last_problem = self._last_problem, None
+        if cached is not None and cached[0] == ids:
+            _, prob, alive = cached
+            sub = sub_problem(prob, None, np.flatnonzero(alive))
+            counts = np.bincount(sub.host, minlength=len(frames))
+            ok = all(len(kf.active) == counts[f] for f, kf in enumerate(frames))
+            if ok and sub.n_points:
+                d = np.concatenate([kf.active.idepth for kf in frames if len(kf.active)])
+                ok = d.shape == sub.idepth.shape and np.array_equal(d, sub.idepth)
+            ok = ok and all(
+                np.allclose(np.linalg.inv(kf.T_world_cam), sub.T_cw[f], rtol=0, atol=1e-12)
+                and np.array_equal(np.asarray(kf.affine), sub.aff[f])
+                for f, kf in enumerate(frames))
+            if ok:
+                return sub
+        th = np.array([self.energy_th[i] for i in ids])
+        aff_prior = np.stack([self.aff_prior.get(kf.frame_index, np.asarray(kf.affine))
+                              for kf in frames]).astype(np.float64)
+        prob, _ = build_window(frames, self.K, th, aff_prior)
+        return prob
+
+    def marginalize_frame(self, window: list[Any], victim: Any, fej: bool = True) -> bool:
+        """Fold ``victim`` (still in ``window``, with its points) into the prior.
+
+        Uses the keyframes that have been through a BA (the newest, not yet optimised one
+        is left out) at the FEJ linearisation point: frames already in the prior at their
+        x0, the others at their current state. ``fej=False`` linearises every frame at its
+        current state (an ablation / test of FEJ). Returns False when nothing was done
+        (marginalisation off, or the victim never optimised).
+        """
+        s = self.settings
+        if not s.enabled or not s.marginalize or victim.frame_index not in self.energy_th:
+            return False
+        t0 = time.perf_counter()
+        frames = [kf for kf in window if kf.frame_index in self.energy_th]
+        ids = [kf.frame_index for kf in frames]
+        self.prior = self.prior.keep(ids)
+        prob = self._problem_for(frames)
+        if fej:
+            for k, fid in enumerate(self.prior.frame_ids):
+                slot = ids.index(fid)
+                prob.T_cw[slot] = self.prior.T_cw0[k]
+                prob.aff[slot] = self.prior.aff0[k]
+        self.prior = marginalize_into_prior(
+            self.prior, prob, ids, ids.index(victim.frame_index), s.huber, s.marg_weight,
+            (s.affine_prior_a, s.affine_prior_b), s.marg_other_residuals)
+        self.last_marg_ms = 1e3 * (time.perf_counter() - t0)
+        log.debug("marginalised keyframe %d: prior on %d frames, %.1f ms",
+                  victim.frame_index, self.prior.n_frames, self.last_marg_ms)
+        return True
 
     def optimize(self, window: list[Any]) -> OptimizeResult | None:
         """Optimise the window in place (poses, affine, idepths) and drop outlier points."""
@@ -227,9 +360,16 @@ class WindowBA:
                 self.energy_th[window[f].frame_index] = float(prob.energy_th[f])
             lin = linearize(prob, s.huber, True,
                             affine_prior=(s.affine_prior_a, s.affine_prior_b))
-        res, lin = optimize_problem(prob, s, lin)
+        term = None
+        if s.marginalize and self.prior.n_frames:
+            ids = [kf.frame_index for kf in window]
+            self.prior = self.prior.keep(ids)  # frames gone without marginalisation (reset)
+            if self.prior.n_frames:
+                term = PriorTerm.for_window(self.prior, ids)
+        res, lin = optimize_problem(prob, s, lin, term)
         drop = outlier_points(lin, prob.idepth, s.min_good)
         res.removed = write_back(window, prob, kept, drop)
+        self._last_problem = ([kf.frame_index for kf in window], prob, ~drop)
         live = {kf.frame_index for kf in window}
         for d in (self.energy_th, self.aff_prior):
             for k in [k for k in d if k not in live]:

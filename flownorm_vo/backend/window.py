@@ -33,6 +33,14 @@ class BASettings:
     ``ba_iterations`` (DSO maxOptIterations 6), ``ba_huber`` (9), ``ba_affine_prior_a`` /
     ``ba_affine_prior_b`` (weights pulling (A, B) to their tracked values), ``ba_min_good``
     (points with fewer IN residuals are dropped), ``ba_lambda`` (initial LM λ).
+
+    Marginalisation (:mod:`.marginalize`): ``ba_marginalize`` (bool, True: keyframes leaving
+    fold into a FEJ prior), ``ba_marg_weight`` (0.25, DSO margWeightFac on the marginalised
+    residuals), ``ba_marg_other_residuals`` (True: other points' residuals in the leaving
+    keyframe enter with their own idepth copy; False: dropped, as DSO), ``ba_gauge``
+    ("auto": "nullspace" while a marginalisation prior is present — no frame fixed, a weak
+    prior on the 7 gauge directions + step orthogonalisation — else "anchor", the oldest
+    keyframe fixed + the scale prior).
     """
 
     enabled: bool = True
@@ -43,6 +51,16 @@ class BASettings:
     min_good: int = 1
     lambda_init: float = 1e-2
     scale_gauge: bool = True
+    marginalize: bool = True
+    marg_weight: float = 0.25
+    marg_other_residuals: bool = True
+    gauge: str = "auto"
+
+    def gauge_mode(self, has_prior: bool) -> str:
+        """"anchor" or "nullspace" (``gauge`` "auto" resolved: nullspace iff a prior)."""
+        if self.gauge == "auto":
+            return "nullspace" if has_prior else "anchor"
+        return self.gauge
 
     @classmethod
     def from_config(cls, cfg: Any) -> BASettings:
@@ -55,6 +73,11 @@ class BASettings:
             affine_prior_b=float(getattr(cfg, "ba_affine_prior_b", d.affine_prior_b)),
             min_good=int(getattr(cfg, "ba_min_good", d.min_good)),
             lambda_init=float(getattr(cfg, "ba_lambda", d.lambda_init)),
+            marginalize=bool(getattr(cfg, "ba_marginalize", d.marginalize)),
+            marg_weight=float(getattr(cfg, "ba_marg_weight", d.marg_weight)),
+            marg_other_residuals=bool(getattr(cfg, "ba_marg_other_residuals",
+                                              d.marg_other_residuals)),
+            gauge=str(getattr(cfg, "ba_gauge", d.gauge)),
         )
 
 
