@@ -69,7 +69,7 @@ def cmd_config(args: argparse.Namespace) -> int:
     import yaml
 
     if args.reference:
-        print(format_config_reference())
+        print(format_config_reference(), end="")
         return 0
     print(yaml.safe_dump(to_dict(_load(args)), sort_keys=False, allow_unicode=True), end="")
     return 0
