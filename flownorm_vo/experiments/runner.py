@@ -1,0 +1,143 @@
+"""One run of the grid → one store row: the code every worker (pool or Dask) executes.
+
+:func:`execute_task` never raises: a run that fails is recorded with ``status: failed``
+and the error message, so the rest of the grid goes on. The row holds the metrics of
+the TUM-MonoVO protocol (``e_align`` first), the loss counters the max-skip columns of
+Table I need, timings, and the path of the run's own output folder.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flownorm_vo.experiments.grid import RunTask
+from flownorm_vo.experiments.store import ResultStore
+
+log = logging.getLogger(__name__)
+
+METRIC_KEYS = ("e_align", "e_scale", "e_rot_deg", "e_rmse", "ate_rmse", "ate_percent")
+
+
+def _base_row(task: RunTask) -> dict[str, Any]:
+    return {
+        "run_id": task.run_id, "run_hash": task.run_hash, "spec_hash": task.spec_hash,
+        "dataset": task.dataset, "dataset_path": task.dataset_path, "method": task.method,
+        "flow_source": task.flow_source, "skip": task.skip, "repetition": task.repetition,
+        "seed": task.seed, "out_dir": task.out_dir,
+    }
+
+
+def row_from_summary(task: RunTask, summary: dict[str, Any], wall_s: float) -> dict[str, Any]:
+    """Store row of a finished run from its ``summary.json`` dict.
+
+    ``lost`` (the max-skip-without-loss bookkeeping): the run lost tracking at least once
+    (``losses`` > 0), did not finish, or has no finite e_align (DSO stops at LOST and then
+    has no end segment, reference.md §1.3 item 7).
+    """
+    metrics = {k: v for k, v in (summary.get("metrics") or {}).items()}
+    for k in METRIC_KEYS:
+        metrics.setdefault(k, math.inf)
+    e_align = float(metrics["e_align"])
+    losses = int(summary.get("losses", 0) or 0)
+    status = str(summary.get("status", "finished"))
+    row = _base_row(task)
+    row.update({
+        "status": "finished" if status == "finished" else "failed",
+        "error": summary.get("error") or ("" if status == "finished" else status),
+        **{k: metrics[k] for k in METRIC_KEYS},
+        "metrics": metrics,
+        "losses": losses,
+        "resets": summary.get("resets", []),
+        "lost": bool(losses > 0 or status != "finished" or not math.isfinite(e_align)),
+        "frames": summary.get("frames"),
+        "frames_tracked": summary.get("frames_tracked"),
+        "keyframes": summary.get("keyframes"),
+        "fps": summary.get("fps"),
+        "wall_time_s": wall_s,
+        "timing_ms_per_frame": summary.get("timing_ms_per_frame", {}),
+    })
+    return row
+
+
+def failed_row(task: RunTask, message: str, wall_s: float = math.nan) -> dict[str, Any]:
+    """Row of a run that raised (or whose worker died): failed, lost, every metric inf."""
+    row = _base_row(task)
+    row.update({"status": "failed", "error": message, **{k: math.inf for k in METRIC_KEYS},
+                "metrics": {}, "losses": 0, "resets": [], "lost": True, "frames": None,
+                "frames_tracked": None, "keyframes": None, "fps": None,
+                "wall_time_s": wall_s})
+    return row
+
+
+def _run_ours(task: RunTask) -> dict[str, Any]:
+    from flownorm_vo.config import Config, from_dict
+    from flownorm_vo.run import run_sequence
+
+    cfg = from_dict(Config, task.vo_config, source=f"run {task.run_id}")
+    return run_sequence(task.dataset_path, cfg, task.out_dir, progress=False)
+
+
+def execute_task(task: RunTask) -> dict[str, Any]:
+    """Run one task, write its row into the store, return the row (never raises)."""
+    t0 = time.perf_counter()
+    if task.threads is not None:
+        import cv2
+
+        cv2.setNumThreads(int(task.threads))
+    try:
+        if task.method == "dso-cpp":
+            from flownorm_vo.experiments.dso_cpp import run_dso_cpp
+
+            summary = run_dso_cpp(task)
+        else:
+            summary = _run_ours(task)
+        row = row_from_summary(task, summary, time.perf_counter() - t0)
+    except Exception as exc:  # recorded, never propagated: the grid goes on
+        from flownorm_vo.errors import FlownormError
+
+        msg = str(exc) if isinstance(exc, FlownormError) else f"{type(exc).__name__}: {exc}"
+        log.debug("run %s failed:\n%s", task.run_id, traceback.format_exc())
+        row = failed_row(task, msg, time.perf_counter() - t0)
+    ResultStore(Path(task.store_dir).parent).put(row)
+    return row
+
+
+def score_trajectory(est: Any, gt: Any, evaluation: Any) -> dict[str, Any]:
+    """Metrics of an estimated Trajectory against a per-frame GT, as ``run_sequence`` scores.
+
+    gt: one row per (selected) frame, NaN rows where unknown. A GT valid everywhere
+    (rendered, ICL-NUIM) is cut to start/end segments (``make_segment_gt``) first.
+    evaluation: the VO config's ``evaluation`` section (align, max_time_diff,
+    segment_fraction).
+    """
+    from flownorm_vo.evaluation.metrics import (
+        alignment_error,
+        ate,
+        make_segment_gt,
+        trajectory_length,
+    )
+
+    valid = gt.valid_mask()
+    res: dict[str, Any] = {"frames_estimated": len(est)}
+    if valid.sum() >= 3 and len(est) >= 3:
+        gtv = gt.subset(np.flatnonzero(valid))
+        try:
+            a = ate(est, gtv, align=evaluation.align, max_diff=evaluation.max_time_diff)
+            length = trajectory_length(gtv)
+            res.update(ate_rmse=a.rmse, ate_matched=a.n, gt_length=length,
+                       ate_percent=100.0 * a.rmse / length if length > 0 else math.nan)
+        except ValueError as exc:
+            res["ate_error"] = str(exc)
+    sync = gt if not valid.all() else make_segment_gt(gt, evaluation.segment_fraction)
+    al = alignment_error(est, sync)
+    res.update(e_align=al.e_align, e_scale=al.e_s, e_rot_deg=al.e_r_deg, e_rmse=al.e_rmse)
+    if not al.ok:
+        res["e_align_reason"] = al.reason
+    return res
