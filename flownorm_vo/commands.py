@@ -233,17 +233,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _spec_kind(path: str) -> str:
-    from flownorm_vo.config import read_yaml
-
-    data = read_yaml(path)
-    return str(data.get("experiment", data.get("kind", "skip_sweep")))
-
-
 def cmd_experiment(args: argparse.Namespace) -> int:
     """Run an experiment spec; its ``experiment:`` key says which kind."""
-    kind = _spec_kind(args.spec)
-    if kind == "pairs":
+    from flownorm_vo.experiments import spec_kind
+
+    if spec_kind(args.spec) == "pairs":
         from flownorm_vo.evaluation.pairs import run_pair_benchmark
 
         result = run_pair_benchmark(args.spec, args.out, args.overrides)
