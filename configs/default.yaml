@@ -55,6 +55,7 @@ initializer:
   n_levels: null
   huber: 9.0
   max_frames: 20
+  max_wait_frames: 4
   max_rmse: 12.0
   optimize_affine: true
   seed: 0

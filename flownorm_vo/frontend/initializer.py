@@ -85,6 +85,7 @@ class InitializerConfig:
     n_levels: int | None = None
     huber: float = 9.0
     max_frames: int = 20
+    max_wait_frames: int = 4
     max_rmse: float = 12.0
     optimize_affine: bool = True
     seed: int = 0
@@ -123,8 +124,8 @@ class InitializerConfig:
         for key in positive:
             if not getattr(self, key) > 0:
                 raise ConfigError(f"init.{key} must be > 0, got {getattr(self, key)}")
-        for key in ("max_frames", "frames_after_snap", "flow_points", "min_inliers",
-                    "refine_iterations", "n_neighbours", "n_candidates"):
+        for key in ("max_frames", "max_wait_frames", "frames_after_snap", "flow_points",
+                    "min_inliers", "refine_iterations", "n_neighbours", "n_candidates"):
             if int(getattr(self, key)) < 1:
                 raise ConfigError(f"init.{key} must be >= 1, got {getattr(self, key)}")
         for key in ("min_good_fraction", "min_inlier_fraction", "reg_weight"):
@@ -340,8 +341,9 @@ class _FlowMethod:
                  and g.inliers.sum() >= cfg.min_inlier_fraction * n_match]
         if not cands:
             # noisy flow on a small baseline often fits no motion well yet: keep the first
-            # frame and wait for more motion; give up (and re-seed) only after max_frames
-            if fid < cfg.max_frames:
+            # frame a few frames longer; then give up and re-seed (at large frame skips the
+            # flow to an ever more distant frame only gets worse)
+            if fid < cfg.max_wait_frames:
                 return None
             return _failure("flow", REASON_INLIERS, fid, n_inliers=0, matched=n_match)
         if _ambiguous(cands, cfg):
