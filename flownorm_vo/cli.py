@@ -97,6 +97,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("results", help="results folder or file of an experiment")
     p.add_argument("--out", help="where to write (default: beside the results)")
 
+    p = sub.add_parser("flow", help="optical flow from image A to image B (.flo, optional PNG)")
+    p.add_argument("image_a", help="first image (host)")
+    p.add_argument("image_b", help="second image (target)")
+    p.add_argument("--out", required=True, help="output .flo file, at A's full resolution")
+    p.add_argument("--source", choices=("network", "dis"), default="network", help="flow source")
+    p.add_argument("--png", help="also write a colour-coded PNG")
+    p.add_argument("--weights", help="network weights file (default: the shipped ones)")
+
+    p = sub.add_parser("train-flow", help="train the flow network on rendered pairs")
+    p.add_argument("config", nargs="?", default="configs/train_flow.yaml", help="training YAML")
+    p.add_argument(
+        "--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
+        help="dotted override of the training config (repeatable)",
+    )
+
     p = sub.add_parser("config", help="print the resolved configuration or its reference")
     p.add_argument("--reference", action="store_true", help="print the key reference (Markdown)")
     _add_config_args(p)

@@ -259,3 +259,57 @@ def cmd_report(args: argparse.Namespace) -> int:
     for path in make_report(args.results, args.out):
         print(path)
     return 0
+
+
+def _read_grey(path: str) -> Any:
+    import cv2
+    import numpy as np
+
+    if not Path(path).is_file():
+        raise InputError(path, "image not found")
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(path, "unreadable image")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[:, :, :3], cv2.COLOR_BGR2GRAY)
+    if img.dtype == np.uint16:
+        img = img / 257.0
+    return img.astype(np.float32)
+
+
+def cmd_flow(args: argparse.Namespace) -> int:
+    """Flow from A to B at A's full resolution, as .flo (and a colour PNG)."""
+    from flownorm_vo.flow.base import resize_flow
+    from flownorm_vo.flow.flo import write_flo
+
+    a, b = _read_grey(args.image_a), _read_grey(args.image_b)
+    if a.shape != b.shape:
+        raise InputError(args.image_b, f"size {b.shape[1]}x{b.shape[0]} differs from image A "
+                         f"({a.shape[1]}x{a.shape[0]})")
+    if args.source == "dis":
+        from flownorm_vo.flow.dis import DisFlowSource
+
+        source: Any = DisFlowSource()
+    else:
+        from flownorm_vo.flow import network_source
+
+        source = network_source.NetworkFlowSource(
+            weights=args.weights or network_source.DEFAULT_WEIGHTS)
+    field = source.predict(a, b)
+    flow = resize_flow(field.flow, a.shape[1], a.shape[0])
+    write_flo(args.out, flow)
+    print(f"flow {args.source}: {a.shape[1]}x{a.shape[0]} -> {args.out} "
+          f"(sigma {field.sigma:.2f} px at {field.width}x{field.height})")
+    if args.png:
+        from flownorm_vo.output.flowviz import write_flow_png
+
+        write_flow_png(args.png, flow)
+        print(f"colour-coded flow -> {args.png}")
+    return 0
+
+
+def cmd_train_flow(args: argparse.Namespace) -> int:
+    """Train the flow network (resumes from the run folder's last checkpoint)."""
+    from flownorm_vo.flow.train import main as train_main
+
+    return train_main(args.config, args.overrides)

@@ -65,3 +65,26 @@ def test_config_reference_is_markdown(capsys: pytest.CaptureFixture[str]) -> Non
     assert main(["config", "--reference"]) == 0
     out = capsys.readouterr().out
     assert "| `dataset.skip` | int | `1` |" in out
+
+
+def test_flow_command_writes_flo_at_full_resolution(tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+
+    from flownorm_vo.flow.flo import read_flo
+
+    rng = np.random.default_rng(0)
+    a = cv2.GaussianBlur((rng.random((120, 160)) * 255).astype(np.float32), (0, 0), 2)
+    b = np.roll(a, 3, axis=1)  # content moves 3 px to the right
+    cv2.imwrite(str(tmp_path / "a.png"), np.clip(a * 3 - 250, 0, 255).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "b.png"), np.clip(b * 3 - 250, 0, 255).astype(np.uint8))
+    out, png = tmp_path / "f.flo", tmp_path / "f.png"
+    res = run_cli("flow", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--out", str(out),
+                  "--source", "dis", "--png", str(png))
+    assert res.returncode == 0, res.stderr
+    flow = read_flo(out)
+    assert flow.shape == (120, 160, 2)
+    assert abs(float(np.median(flow[20:-20, 20:-20, 0])) - 3.0) < 0.5
+    assert png.is_file()
+    bad = run_cli("flow", str(tmp_path / "a.png"), str(tmp_path / "nope.png"), "--out", str(out))
+    assert bad.returncode == 2 and "nope.png" in bad.stderr

@@ -4,7 +4,7 @@
 # (about 10 minutes on 2 CPU cores). Override any key with --set, e.g. --set pairs.count=50.
 experiment: pairs
 seed: 0
-methods: [dso, flownorm_oracle, flownorm_dis, flowinit_dis]
+methods: [dso, flownorm_oracle, flownorm_dis, flowinit_dis, flownorm_network, flowinit_network]
 baseline: dso            # the plain Huber tracker the targets compare against
 compare: flownorm_oracle # the method the targets are about
 pairs:

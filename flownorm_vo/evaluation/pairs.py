@@ -454,9 +454,21 @@ def _dis_flow(ctx: PairContext) -> FlowField:
     return src.predict(ctx.pair.image_a, ctx.pair.image_b)
 
 
+def _network_flow(ctx: PairContext) -> FlowField:
+    """The shipped flow network (flownorm_vo/flow/weights), loaded once per benchmark."""
+    src = ctx.shared.get("network")
+    if src is None:
+        from flownorm_vo.flow.network_source import NetworkFlowSource
+
+        src = NetworkFlowSource()
+        ctx.shared["network"] = src
+    return src.predict(ctx.pair.image_a, ctx.pair.image_b)
+
+
 register_method("dso", _plain)
 register_flow_source("oracle", _oracle_flow)
 register_flow_source("dis", _dis_flow)
+register_flow_source("network", _network_flow)
 
 
 # --------------------------------------------------------------------------------------
