@@ -160,31 +160,10 @@ def _make_oracle(root: Path, ds: Any, cfg: Config) -> SequenceOracleFlow:
 
 
 def _score(out: Path, ds: Any, cfg: Config) -> dict[str, Any]:
-    from flownorm_vo.evaluation.metrics import (
-        alignment_error,
-        ate,
-        make_segment_gt,
-        trajectory_length,
-    )
+    from flownorm_vo.evaluation.metrics import score_trajectory
     from flownorm_vo.trajectory import read_tum
 
-    est = read_tum(out / "trajectory.txt")
-    gt = ds.ground_truth
-    valid = gt.valid_mask()
-    res: dict[str, Any] = {"frames_estimated": len(est)}
-    if valid.sum() >= 3 and len(est) >= 3:
-        gtv = gt.subset(np.flatnonzero(valid))
-        try:
-            a = ate(est, gtv, align=cfg.evaluation.align, max_diff=cfg.evaluation.max_time_diff)
-            length = trajectory_length(gtv)
-            res.update(ate_rmse=a.rmse, ate_matched=a.n, gt_length=length,
-                       ate_percent=100.0 * a.rmse / length if length > 0 else float("nan"))
-        except ValueError as exc:
-            res["ate_error"] = str(exc)
-    sync = gt if not valid.all() else make_segment_gt(gt, cfg.evaluation.segment_fraction)
-    al = alignment_error(est, sync)
-    res.update(e_align=al.e_align, e_scale=al.e_s, e_rot_deg=al.e_r_deg, e_rmse=al.e_rmse)
-    return res
+    return score_trajectory(read_tum(out / "trajectory.txt"), ds.ground_truth, cfg.evaluation)
 
 
 def _plain(v: Any) -> Any:

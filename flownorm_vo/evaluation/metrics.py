@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -368,3 +368,30 @@ def make_segment_gt(traj: Trajectory, fraction: float = 0.15) -> Trajectory:
     T[~keep] = np.nan
     T[~keep, 3] = (0.0, 0.0, 0.0, 1.0)
     return Trajectory(traj.timestamps.copy(), T)
+
+
+def score_trajectory(est: Trajectory, gt: Trajectory, evaluation: Any) -> dict[str, Any]:
+    """Metrics of an estimated Trajectory against a per-frame GT, as ``run_sequence`` scores.
+
+    gt: one row per (selected) frame, NaN rows where unknown. A GT valid everywhere
+    (rendered, ICL-NUIM) is cut to start/end segments (``make_segment_gt``) first.
+    evaluation: the VO config's ``evaluation`` section (align, max_time_diff,
+    segment_fraction).
+    """
+    valid = gt.valid_mask()
+    res: dict[str, Any] = {"frames_estimated": len(est)}
+    if valid.sum() >= 3 and len(est) >= 3:
+        gtv = gt.subset(np.flatnonzero(valid))
+        try:
+            a = ate(est, gtv, align=evaluation.align, max_diff=evaluation.max_time_diff)
+            length = trajectory_length(gtv)
+            res.update(ate_rmse=a.rmse, ate_matched=a.n, gt_length=length,
+                       ate_percent=100.0 * a.rmse / length if length > 0 else math.nan)
+        except ValueError as exc:
+            res["ate_error"] = str(exc)
+    sync = gt if not valid.all() else make_segment_gt(gt, evaluation.segment_fraction)
+    al = alignment_error(est, sync)
+    res.update(e_align=al.e_align, e_scale=al.e_s, e_rot_deg=al.e_r_deg, e_rmse=al.e_rmse)
+    if not al.ok:
+        res["e_align_reason"] = al.reason
+    return res

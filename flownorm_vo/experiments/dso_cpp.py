@@ -9,7 +9,7 @@ sequence), call::
 
 in the run folder, read the ``result.txt`` it writes there (TUM format, camera-to-world,
 poses of the marginalised keyframes; reference.md §3.6) and score it exactly like our
-runs (:func:`~flownorm_vo.experiments.runner.score_trajectory`).
+runs (:func:`~flownorm_vo.evaluation.metrics.score_trajectory`).
 
 TUM-MonoVO folders (and our rendered sequences) are passed with their own camera.txt,
 pcalib.txt and vignette.png, so DSO undistorts them itself. Other layouts (ICL-NUIM,
@@ -141,7 +141,7 @@ def run_dso_cpp(task: RunTask) -> dict[str, Any]:
     from flownorm_vo.config import Config, dump_config, from_dict
     from flownorm_vo.datasets import DatasetOptions, open_dataset
     from flownorm_vo.datasets.detect import detect_layout
-    from flownorm_vo.experiments.runner import score_trajectory
+    from flownorm_vo.evaluation.metrics import score_trajectory
     from flownorm_vo.trajectory import read_tum
 
     settings = task.dso_cpp

@@ -15,8 +15,6 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from flownorm_vo.experiments.grid import RunTask
 from flownorm_vo.experiments.store import ResultStore
 
@@ -109,35 +107,3 @@ def execute_task(task: RunTask) -> dict[str, Any]:
     return row
 
 
-def score_trajectory(est: Any, gt: Any, evaluation: Any) -> dict[str, Any]:
-    """Metrics of an estimated Trajectory against a per-frame GT, as ``run_sequence`` scores.
-
-    gt: one row per (selected) frame, NaN rows where unknown. A GT valid everywhere
-    (rendered, ICL-NUIM) is cut to start/end segments (``make_segment_gt``) first.
-    evaluation: the VO config's ``evaluation`` section (align, max_time_diff,
-    segment_fraction).
-    """
-    from flownorm_vo.evaluation.metrics import (
-        alignment_error,
-        ate,
-        make_segment_gt,
-        trajectory_length,
-    )
-
-    valid = gt.valid_mask()
-    res: dict[str, Any] = {"frames_estimated": len(est)}
-    if valid.sum() >= 3 and len(est) >= 3:
-        gtv = gt.subset(np.flatnonzero(valid))
-        try:
-            a = ate(est, gtv, align=evaluation.align, max_diff=evaluation.max_time_diff)
-            length = trajectory_length(gtv)
-            res.update(ate_rmse=a.rmse, ate_matched=a.n, gt_length=length,
-                       ate_percent=100.0 * a.rmse / length if length > 0 else math.nan)
-        except ValueError as exc:
-            res["ate_error"] = str(exc)
-    sync = gt if not valid.all() else make_segment_gt(gt, evaluation.segment_fraction)
-    al = alignment_error(est, sync)
-    res.update(e_align=al.e_align, e_scale=al.e_s, e_rot_deg=al.e_r_deg, e_rmse=al.e_rmse)
-    if not al.ok:
-        res["e_align_reason"] = al.reason
-    return res
