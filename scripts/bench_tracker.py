@@ -14,68 +14,16 @@ import argparse
 import statistics
 import time
 
-import cv2
 import numpy as np
 
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.frontend.tracker import CoarseTracker
-from flownorm_vo.geometry.lie import se3_exp, se3_inverse
+from flownorm_vo.geometry.lie import se3_exp
+from flownorm_vo.synth.plane import K640 as K
+from flownorm_vo.synth.plane import OracleFlow, plane_idepth, select_points, texture, warp_plane
 
-K = np.array([[400.0, 0.0, 319.5], [0.0, 400.0, 239.5], [0.0, 0.0, 1.0]])
 PLANE_N = np.array([0.0, -0.2, 1.0]) / np.linalg.norm([0.0, -0.2, 1.0])
 PLANE_D = 2.0
-
-
-def texture(w: int, h: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    img = np.zeros((h, w))
-    for sigma, amp in ((2.0, 0.6), (5.0, 1.0), (12.0, 1.4)):
-        n = cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), sigma)
-        img += amp * n / n.std()
-    return np.clip(128.0 + 30.0 * img, 0, 255).astype(np.float32)
-
-
-def warp_plane(host: np.ndarray, T_target_host: np.ndarray) -> np.ndarray:
-    h, w = host.shape
-    T_ht = se3_inverse(T_target_host)
-    uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
-    rays = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], -1)
-    rh = rays @ T_ht[:3, :3].T
-    lam = (PLANE_D - PLANE_N @ T_ht[:3, 3]) / (rh @ PLANE_N)
-    X = lam[..., None] * rh + T_ht[:3, 3]
-    mx = (K[0, 0] * X[..., 0] / X[..., 2] + K[0, 2]).astype(np.float32)
-    my = (K[1, 1] * X[..., 1] / X[..., 2] + K[1, 2]).astype(np.float32)
-    return cv2.remap(host, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-
-
-def select_points(grad_sq: np.ndarray, block: int = 12, margin: int = 8):
-    h, w = grad_sq.shape
-    us, vs = [], []
-    for y0 in range(margin, h - margin - block + 1, block):
-        for x0 in range(margin, w - margin - block + 1, block):
-            k = int(np.argmax(grad_sq[y0:y0 + block, x0:x0 + block]))
-            us.append(x0 + k % block)
-            vs.append(y0 + k // block)
-    return np.array(us, float), np.array(vs, float)
-
-
-class PlaneFlow:
-    """Ground-truth flow positions (σ = 1 px at level 0), to time the FlowNorm path."""
-
-    def __init__(self, T: np.ndarray) -> None:
-        self.T = T
-
-    def positions_at_level(self, u, v, level, image_size):
-        s = 0.5**level
-        u0, v0 = (u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5
-        rays = np.stack([(u0 - K[0, 2]) / K[0, 0], (v0 - K[1, 2]) / K[1, 1], np.ones_like(u0)])
-        idp = PLANE_N @ rays / PLANE_D
-        q = self.T[:3, :3] @ rays + self.T[:3, 3:4] * idp
-        pu, pv = K[0, 0] * q[0] / q[2] + K[0, 2], K[1, 1] * q[1] / q[2] + K[1, 2]
-        return (pu + 0.5) * s - 0.5, (pv + 0.5) * s - 0.5
-
-    def sigma_at_level(self, level, image_size):
-        return 0.5**level
 
 
 def time_track(tracker: CoarseTracker, target: Pyramid, repeats: int, flow) -> list[float]:
@@ -97,7 +45,7 @@ def main() -> None:
 
     host = texture(640, 480, 0)
     T = se3_exp(np.array([0.03, 0.01, -0.02, *np.deg2rad([0.5, -1.0, 0.3])]))
-    target_img = warp_plane(host, T)
+    target_img = warp_plane(host, K, PLANE_N, PLANE_D, T)
     t0 = time.perf_counter()
     P = Pyramid(host, K)
     t_pyr_first = time.perf_counter() - t0
@@ -105,9 +53,8 @@ def main() -> None:
     Q = Pyramid(target_img, K)
     t_pyr = 1e3 * (time.perf_counter() - t0)
     u, v = select_points(P.grad_sq[0])
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)])
-    idepth = PLANE_N @ rays / PLANE_D
-    flow = PlaneFlow(T) if args.flow else None
+    idepth = plane_idepth(K, PLANE_N, PLANE_D, u, v)
+    flow = OracleFlow(K, PLANE_N, PLANE_D, T, sigma=1.0) if args.flow else None
 
     results = {}
     for backend, reps in (("numba", args.repeats), ("numpy", args.numpy_repeats)):

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _tracker_synth import (
+
+from flownorm_vo.errors import ConfigError
+from flownorm_vo.frontend.pyramid import Pyramid
+from flownorm_vo.frontend.tracker import CoarseTracker, TrackerConfig
+from flownorm_vo.geometry.lie import se3_inverse, se3_log
+from flownorm_vo.kernels import photometric as ph
+from flownorm_vo.synth.plane import (
     K640,
     OracleFlow,
     plane_idepth,
@@ -13,12 +19,6 @@ from _tracker_synth import (
     texture,
     warp_plane,
 )
-
-from flownorm_vo.errors import ConfigError
-from flownorm_vo.frontend.pyramid import Pyramid
-from flownorm_vo.frontend.tracker import CoarseTracker, TrackerConfig
-from flownorm_vo.geometry.lie import se3_inverse, se3_log
-from flownorm_vo.kernels import photometric as ph
 
 PLANE_N = np.array([0.0, -0.2, 1.0]) / np.linalg.norm([0.0, -0.2, 1.0])
 PLANE_D = 2.0

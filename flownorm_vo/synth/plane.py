@@ -1,4 +1,4 @@
-"""Synthetic two-view scenes for the tracker tests and benchmark (a textured plane).
+"""Two views of a textured plane with exact geometry: tracker tests and benchmarks.
 
 The host image is smoothed multi-scale noise; the target is the host warped through a known
 plane ``n·X = d`` (host frame) and pose ``T_target_host`` with bilinear sampling (cv2.remap).
@@ -69,7 +69,8 @@ def pose(v: tuple[float, float, float], w_deg: tuple[float, float, float]) -> np
 
 
 class OracleFlow:
-    """Ground-truth flow positions of host pixels under a known pose and plane (test only)."""
+    """Ground-truth flow positions of host pixels under a known pose and plane (tests and
+    benchmarks; implements the tracker's FlowPositions protocol)."""
 
     def __init__(self, K: np.ndarray, n: np.ndarray, d: float, T_target_host: np.ndarray,
                  sigma: float = 0.5, bias: tuple[float, float] = (0.0, 0.0)) -> None:
