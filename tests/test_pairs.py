@@ -121,10 +121,11 @@ def test_dotted_overrides_reach_the_spec() -> None:
 
 def test_methods_are_pluggable_by_name() -> None:
     names = pb.available_methods()
-    for name in ("dso", "flownorm_oracle", "flownorm_dis", "flowinit_oracle", "flowinit_dis"):
+    for name in ("dso", "flownorm_oracle", "flownorm_dis", "flowinit_oracle", "flowinit_dis",
+                 "flownorm_network", "flowinit_network"):
         assert name in names
     with pytest.raises(KeyError):
-        pb.get_method("flownorm_network")  # not registered until the network lands
+        pb.get_method("flownorm_nosuchsource")
     pb.register_flow_source("zero_test", lambda ctx: ctx.flow("oracle"))
     try:
         assert callable(pb.get_method("flownorm_zero_test"))
