@@ -14,6 +14,7 @@ import re
 import threading
 import zipfile
 import zlib
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -115,19 +116,22 @@ def decode_grey_u8(data: np.ndarray | None, where: str) -> np.ndarray:
     return np.ascontiguousarray(data)
 
 
-class ImageSource:
+class ImageSource(ABC):
     """Ordered list of images; ``load(i)`` → (H, W) uint8 grey, ``describe(i)`` → its path."""
 
+    @abstractmethod
     def __len__(self) -> int:
-        raise NotImplementedError
+        """Number of images."""
 
+    @abstractmethod
     def load(self, i: int) -> np.ndarray:
-        raise NotImplementedError
+        """Image ``i`` as (H, W) uint8 grey; InputError naming it when it cannot be read."""
 
+    @abstractmethod
     def describe(self, i: int) -> str:
-        raise NotImplementedError
+        """Where image ``i`` comes from (a path, or archive:member)."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional hook, most sources hold no files
         """Release open files (zip archives)."""
 
 

@@ -192,7 +192,7 @@ def two_view_candidates(
         _, Rs, ts, _ = cv2.decomposeHomographyMat(H, K)
         for R, t in zip(Rs, ts):
             if np.linalg.norm(t) <= 1e-9:
-                # pure rotation: every t fits; a placeholder keeps the (zero) parallax visible
+                # pure rotation: every t fits; a stand-in t keeps the zero parallax visible
                 t = np.array([0.0, 0.0, 1.0])
             out.append(_geometry(a, b, K, R, t, ransac_threshold_px, "homography"))
     out.sort(key=lambda g: g.score)
