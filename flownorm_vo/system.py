@@ -94,8 +94,6 @@ class Keyframe:
     affine: np.ndarray  # absolute (A, B)
     immature: ImmaturePoints
     active: ActivePoints = field(default_factory=ActivePoints.empty)
-    first_rmse: float = math.nan
-    frames_tracked: int = 0
 
     def release(self) -> None:
         """Drop the image data of a keyframe that left the window (memory stays flat)."""
