@@ -38,7 +38,7 @@ from scipy.spatial import cKDTree
 from flownorm_vo.frontend.pattern import PATTERN
 from flownorm_vo.geometry.lie import se3_exp
 from flownorm_vo.kernels.image import bilinear3, sample_bilinear3
-from flownorm_vo.kernels.photometric import huber_energy, huber_weight, pose_jacobian
+from flownorm_vo.kernels.photometric import camera_pieces, huber_energy, huber_weight, pose_jacobian
 
 #: (8, 2) float64 pattern offsets (DSO ``staticPattern[8]``).
 PATTERN_F = np.ascontiguousarray(PATTERN, dtype=np.float64)
@@ -83,13 +83,7 @@ def linearize_points(
     h = img3.shape[0]
     w = img3.shape[1]
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
-    RKi = np.empty((3, 3))
-    t = np.empty(3)
-    for i in range(3):
-        RKi[i, 0] = T[i, 0] / fx
-        RKi[i, 1] = T[i, 1] / fy
-        RKi[i, 2] = T[i, 2] - T[i, 0] * cx / fx - T[i, 1] * cy / fy
-        t[i] = T[i, 3]
+    RKi, t = camera_pieces(cam, T)
     ea = math.exp(affine[0])
     b0 = affine[1]
     H = np.zeros((8, 8))

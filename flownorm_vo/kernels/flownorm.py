@@ -16,6 +16,29 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _cone(
+    e: float, gx: float, gy: float, pu: float, pv: float, fu: float, fv: float, sigma: float
+) -> tuple[bool, float, float]:
+    """Shared geometry of both readings: ``(acts, cos θ, cos θ0)``.
+
+    ``acts`` is False (s = 1) within 2σ of p° and when the descent direction x = −e·g is 0.
+    """
+    vx = fu - pu
+    vy = fv - pv
+    r = math.sqrt(vx * vx + vy * vy)
+    if not (r > 2.0 * sigma):
+        return False, 0.0, 0.0
+    xx = -e * gx
+    xy = -e * gy
+    xn = math.sqrt(xx * xx + xy * xy)
+    if xn == 0.0:
+        return False, 0.0, 0.0
+    cos_t = (vx * xx + vy * xy) / (r * xn)
+    cos_t0 = math.sqrt(r * r - sigma * sigma) / r
+    return True, cos_t, cos_t0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def flownorm_factor(
     e: float, gx: float, gy: float, pu: float, pv: float, fu: float, fv: float, sigma: float
 ) -> float:
@@ -26,19 +49,8 @@ def flownorm_factor(
     s = 1 within 2σ of p°, when x = 0, or when x points into the cone from p' tangent to the
     σ-circle around p°; otherwise (cos θ + 1)/(cos θ0 + 1), falling to 0 at θ = π.
     """
-    vx = fu - pu
-    vy = fv - pv
-    r = math.sqrt(vx * vx + vy * vy)
-    if not (r > 2.0 * sigma):
-        return 1.0
-    xx = -e * gx
-    xy = -e * gy
-    xn = math.sqrt(xx * xx + xy * xy)
-    if xn == 0.0:
-        return 1.0
-    cos_t = (vx * xx + vy * xy) / (r * xn)
-    cos_t0 = math.sqrt(r * r - sigma * sigma) / r
-    if cos_t >= cos_t0:
+    acts, cos_t, cos_t0 = _cone(e, gx, gy, pu, pv, fu, fv, sigma)
+    if not acts or cos_t >= cos_t0:
         return 1.0
     s = (cos_t + 1.0) / (cos_t0 + 1.0)
     # Rounding can push cos θ a hair below −1.
@@ -55,19 +67,8 @@ def flownorm_factor_literal(
     (cos θ + 1)/(cos θ0 + 1) ≥ 1 for cos θ > cos θ0. Kept only to show in tests and on the pair
     benchmark that this reading does not widen the convergence basin; never used by the VO.
     """
-    vx = fu - pu
-    vy = fv - pv
-    r = math.sqrt(vx * vx + vy * vy)
-    if not (r > 2.0 * sigma):
-        return 1.0
-    xx = -e * gx
-    xy = -e * gy
-    xn = math.sqrt(xx * xx + xy * xy)
-    if xn == 0.0:
-        return 1.0
-    cos_t = (vx * xx + vy * xy) / (r * xn)
-    cos_t0 = math.sqrt(r * r - sigma * sigma) / r
-    if cos_t <= cos_t0:
+    acts, cos_t, cos_t0 = _cone(e, gx, gy, pu, pv, fu, fv, sigma)
+    if not acts or cos_t <= cos_t0:
         return 1.0
     return (cos_t + 1.0) / (cos_t0 + 1.0)
 

@@ -124,7 +124,8 @@ def huber_energy(r: float, hw: float) -> float:
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _camera_pieces(cam: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def camera_pieces(cam: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R·K⁻¹ (3,3), t (3,)) of pose T for intrinsics cam = (fx, fy, cx, cy)."""
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     RKi = np.empty((3, 3))
     t = np.empty(3)
@@ -160,7 +161,7 @@ def warp_residuals(
     h = img3.shape[0]
     w = img3.shape[1]
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
-    RKi, t = _camera_pieces(cam, T)
+    RKi, t = camera_pieces(cam, T)
     a = math.exp(affine[0])
     b = affine[1]
     max_energy = 2.0 * huber * cutoff - huber * huber
