@@ -17,6 +17,9 @@ flow:
   sigma: null
   weights: null
   oracle_sigma: 0.5
+  motion_prior: true
+  shift_search: true
+  prior_cell_px: 16
   budget_ms: 30.0
 tracker:
   huber_threshold: 9.0
@@ -50,6 +53,7 @@ tracking:
   rotation_tries: 26
   lost_rmse: 15.0
   lost_rmse_factor: 3.0
+  flownorm_flowinit: true
 initializer:
   method: flow
   n_levels: null

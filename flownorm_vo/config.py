@@ -114,6 +114,10 @@ class TrackingConfig:
         "frame's RMSE is a loss (DSO only checks finiteness)", low=0.0,
     )
     lost_rmse_factor: float = option(3.0, "see lost_rmse", low=1.0)
+    flownorm_flowinit: bool = option(
+        True, "method flownorm also puts FlowInit's pose second in the trial ladder (the "
+        "two strategies combined: FlowNorm widens the basin, the flow's pose starts inside "
+        "it when the prediction is far off); false is the paper's FlowNorm alone")
 
 
 @dataclass
@@ -153,6 +157,16 @@ class FlowConfig:
         None, "flow-network weights file (default: the shipped flownorm_vo/flow/weights)"
     )
     oracle_sigma: float = option(0.5, "σ of the ground-truth oracle flow", low=0.0)
+    motion_prior: bool = option(
+        True, "DIS searches only the error of the constant-motion prediction: the target is "
+        "warped back by the flow the predicted pose and the keyframe's depths imply "
+        "(docs/flow.md)")
+    shift_search: bool = option(
+        True, "DIS also starts from the global image shift (phase correlation) and keeps "
+        "the flow with the lower warp error: large rotations, first frames after an "
+        "initialisation (docs/flow.md)")
+    prior_cell_px: int = option(16, "cell size of the prior's inverse-depth grid (level-0 px)",
+                                low=2)
     budget_ms: float = option(30.0, "longest wait for flow in real-time mode", low=0.0)
 
 

@@ -29,7 +29,7 @@ def make_flow_source(cfg: Config) -> Any:
         from flownorm_vo.flow.dis import DisFlowSource
 
         return DisFlowSource(preset=fc.dis_preset, working_size=(fc.dis_width, fc.dis_height),
-                             sigma=fc.sigma)
+                             sigma=fc.sigma, shift_search=fc.shift_search)
     if fc.source == "network":
         from flownorm_vo.flow import network_source
 

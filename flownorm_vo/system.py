@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from flownorm_vo.flow.base import FlowField
+from flownorm_vo.flow.prior import MotionPrior
 from flownorm_vo.frontend.activation import distance_map, spacing_select
 from flownorm_vo.frontend.immature import (
     ImmaturePoints,
@@ -556,10 +557,20 @@ class System:
         self.sink.on_frame(result)
         return result
 
-    def _submit_flow(self, index: int, image: np.ndarray, reference: int | None) -> Any:
+    def _submit_flow(self, index: int, image: np.ndarray, reference: int | None,
+                     prior: MotionPrior | None = None) -> Any:
         if self.worker is None:
             return None
-        return self.worker.submit(index, image, reference)
+        return self.worker.submit(index, image, reference, prior)
+
+    def _motion_prior(self, ref: TrackingReference, T_pred: np.ndarray) -> MotionPrior | None:
+        """The flow the constant-motion prediction implies, from the reference's points."""
+        pts = ref.tracker.points[0]
+        if len(pts) == 0:
+            return None
+        return MotionPrior(pts[:, 0].copy(), pts[:, 1].copy(), pts[:, 2].copy(),
+                           np.array(T_pred, dtype=np.float64), self.K,
+                           (self.width, self.height), self.cfg.flow.prior_cell_px)
 
     def _wait_flow(self, fut: Any, timings: dict[str, float]) -> FlowField | None:
         if fut is None or self.worker is None:
@@ -665,18 +676,20 @@ class System:
             self._kf_pending = False
             self._frames_since_kf = 0
             self._first_rmse = math.nan
-            self._last_rmse = 100.0
-        fut = None
-        if flow is None and self.method in ("flownorm", "flowinit"):
-            fut = self._submit_flow(index, image, ref.frame_index)
-        elif self.worker is not None:
-            self._submit_flow(index, image, None)  # encoded once, in case it becomes a keyframe
+            # lastCoarseRMSE carries over to the new reference (DSO sets 100 only at start):
+            # the ladder then goes on past a first try that lands in a poor minimum
         assert self._last is not None
         T_last_ref = np.linalg.inv(self._last.T_world_cam) @ ref.T_world_ref
         T_prelast_last = None
         if self._prelast is not None:
             T_prelast_last = np.linalg.inv(self._prelast.T_world_cam) @ self._last.T_world_cam
         tries = trial_poses(T_last_ref, T_prelast_last, self.cfg.tracking.rotation_tries)
+        fut = None
+        if flow is None and self.method in ("flownorm", "flowinit"):
+            prior = self._motion_prior(ref, tries[0]) if self.cfg.flow.motion_prior else None
+            fut = self._submit_flow(index, image, ref.frame_index, prior)
+        elif self.worker is not None:
+            self._submit_flow(index, image, None)  # encoded once, in case it becomes a keyframe
         alpha0, beta0 = relative_affine(ref.affine, self._last.affine)
         if exposure and self._last.exposure:
             alpha0 += math.log(exposure / self._last.exposure)
@@ -686,7 +699,9 @@ class System:
             flow = self._wait_flow(fut, timings)
         use_flow = flow if self.method == "flownorm" else None
         tracker = ref.tracker
-        if self.method == "flowinit" and flow is not None:
+        wants_pose = self.method == "flowinit" or (
+            self.method == "flownorm" and self.cfg.tracking.flownorm_flowinit)
+        if wants_pose and flow is not None:
             from flownorm_vo.flownorm import flowinit_from_field
 
             pts = tracker.points[0]

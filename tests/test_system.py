@@ -109,3 +109,38 @@ def test_late_flow_is_skipped_and_counted(small_sequence: Path, tmp_path: Path) 
     assert s["status"] == "finished"
     assert s["flow_late"] > 0
     assert s["frames_with_flow"] < s["frames_tracked"]
+
+
+def test_large_skip_keeps_tracking_with_the_flow_defaults(small_sequence: Path,
+                                                          tmp_path: Path) -> None:
+    """Skip 9 of the 90-frame sequence (10 frames, ~0.3 s between them): the default
+    flownorm (DIS seeded by the motion prior and the phase-correlation shift, FlowInit's
+    pose in the ladder) tracked every frame (ATE 0.19 %); the paper's FlowNorm alone with
+    unseeded DIS lost once and failed one initialisation (ATE 7.3 %)."""
+    s = _run(small_sequence, tmp_path, "method=flownorm", "dataset.skip=9")
+    assert s["losses"] == 0 and s["init_failures"] == 0
+    assert s["frames_tracked"] == s["frames"]
+    assert s["metrics"]["ate_percent"] < 1.0
+
+
+def test_flownorm_hands_the_flow_worker_a_motion_prior(small_sequence: Path, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from flownorm_vo.flow.prior import MotionPrior
+    from flownorm_vo.flow.worker import FlowWorker
+
+    seen: list[object] = []
+    submit = FlowWorker.submit
+
+    def spy(self, frame_id, image, reference_id, prior=None):  # type: ignore[no-untyped-def]
+        seen.append(prior)
+        return submit(self, frame_id, image, reference_id, prior)
+
+    monkeypatch.setattr(FlowWorker, "submit", spy)
+    _run(small_sequence, tmp_path / "on", "method=flownorm", "dataset.max_frames=12")
+    priors = [p for p in seen if p is not None]
+    assert priors and all(isinstance(p, MotionPrior) for p in priors)
+    assert priors[0].on_grid(80, 60).shape == (60, 80, 2)
+    seen.clear()
+    _run(small_sequence, tmp_path / "off", "method=flownorm", "dataset.max_frames=12",
+         "flow.motion_prior=false")
+    assert seen and all(p is None for p in seen)

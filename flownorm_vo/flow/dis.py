@@ -7,14 +7,16 @@ working resolution; the returned field lives on that grid.
 
 from __future__ import annotations
 
+import math
 import threading
 
 import cv2
 import numpy as np
 
 from flownorm_vo.flow.base import FlowField
+from flownorm_vo.flow.prior import MotionPrior
 
-__all__ = ["DIS_PRESETS", "MEASURED_SIGMA", "DisFlowSource", "to_uint8"]
+__all__ = ["DIS_PRESETS", "MEASURED_SIGMA", "DisFlowSource", "to_uint8", "warp_error"]
 
 DIS_PRESETS: dict[str, int] = {
     "ultrafast": cv2.DISOpticalFlow_PRESET_ULTRAFAST,
@@ -53,6 +55,8 @@ class DisFlowSource:
         keeps the input size. The field is returned on this grid.
     sigma: σ in working-grid pixels; None takes the measured value for (preset,
         working_size) from :data:`MEASURED_SIGMA` (a ValueError if there is none).
+    shift_search: also start DIS from the global image shift (see :meth:`predict`);
+        min_response: the phase-correlation peak it needs (0..1) to be tried.
     """
 
     def __init__(
@@ -61,6 +65,8 @@ class DisFlowSource:
         working_size: tuple[int, int] | None = (320, 240),
         sigma: float | None = None,
         name: str = "dis",
+        shift_search: bool = False,
+        min_response: float = 0.05,
     ) -> None:
         if preset not in DIS_PRESETS:
             raise ValueError(f"unknown DIS preset {preset!r}; choose from {sorted(DIS_PRESETS)}")
@@ -85,6 +91,9 @@ class DisFlowSource:
         self.sigma = float(sigma)
         self._dis = cv2.DISOpticalFlow.create(DIS_PRESETS[preset])
         self._lock = threading.Lock()  # one cv2 DIS object is not safe to share across threads
+        self.shift_search = bool(shift_search)
+        self.min_response = float(min_response)
+        self._hann: np.ndarray | None = None
 
     def _prepare(self, image: np.ndarray) -> np.ndarray:
         img = np.asarray(image)
@@ -96,8 +105,22 @@ class DisFlowSource:
             )
         return to_uint8(img)
 
-    def predict(self, host_image: np.ndarray, target_image: np.ndarray) -> FlowField:
-        """Flow host → target on the working grid (Hw, Ww, 2) float32, σ in those pixels."""
+    def predict(self, host_image: np.ndarray, target_image: np.ndarray,
+                prior: MotionPrior | None = None) -> FlowField:
+        """Flow host → target on the working grid (Hw, Ww, 2) float32, σ in those pixels.
+
+        With a ``prior`` (the flow a predicted pose implies, :mod:`flownorm_vo.flow.prior`)
+        the target is first warped back by the prior flow P, DIS finds the residual flow r
+        between host and warped target, and the result is the composition
+        ``F(p) = r(p) + P(p + r(p))`` (the warped target at q is the target at q + P(q)).
+        DIS then only searches the prediction's error, not the whole displacement.
+
+        With ``shift_search`` a second start is tried: the start (prior, or zero) moved by
+        the global image shift that phase correlation finds between the host and the
+        target warped by it (large rotations move the whole image; DIS does not follow
+        displacements beyond ~40 working-grid pixels). The flow with the lower median
+        photometric warp error is returned.
+        """
         if np.shape(host_image) != np.shape(target_image):
             raise ValueError(
                 f"host and target images differ in size: {np.shape(host_image)} vs "
@@ -105,7 +128,54 @@ class DisFlowSource:
             )
         a = self._prepare(host_image)
         b = self._prepare(target_image)
-        with self._lock:
-            flow = self._dis.calc(a, b, None)
+        h, w = a.shape
+        start = None if prior is None else prior.on_grid(w, h)
+        flow = self._flow_from(a, b, start)
+        if self.shift_search:
+            base = np.zeros((h, w, 2), np.float32) if start is None else start
+            (dx, dy), response = cv2.phaseCorrelate(
+                a.astype(np.float32), _warp(b, base).astype(np.float32), self._window(w, h))
+            if response >= self.min_response and math.hypot(dx, dy) >= 1.0:
+                shifted = base + np.array([dx, dy], np.float32)
+                other = self._flow_from(a, b, shifted)
+                if warp_error(a, b, other) < warp_error(a, b, flow):
+                    flow = other
         return FlowField(flow=np.asarray(flow, dtype=np.float32), sigma=self.sigma,
                          source=f"{self.name}-{self.preset}")
+
+    def _window(self, w: int, h: int) -> np.ndarray:
+        if self._hann is None or self._hann.shape != (h, w):
+            self._hann = cv2.createHanningWindow((w, h), cv2.CV_32F)
+        return self._hann
+
+    def _flow_from(self, a: np.ndarray, b: np.ndarray, start: np.ndarray | None) -> np.ndarray:
+        """DIS from zero (``start`` None) or DIS of the residual after ``start``, composed."""
+        if start is None:
+            with self._lock:
+                return self._dis.calc(a, b, None)
+        with self._lock:
+            r = self._dis.calc(a, _warp(b, start), None)
+        return r + _warp(start, r)
+
+
+def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    return xs, ys
+
+
+def _warp(image: np.ndarray, flow: np.ndarray, border: int = cv2.BORDER_REPLICATE,
+          value: float = 0.0) -> np.ndarray:
+    """``image`` sampled at p + flow(p) (bilinear): the target seen in the host's pixels."""
+    xs, ys = _grid(flow.shape[0], flow.shape[1])
+    return cv2.remap(image, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR,
+                     borderMode=border, borderValue=value)
+
+
+def warp_error(host: np.ndarray, target: np.ndarray, flow: np.ndarray) -> float:
+    """Median |host(p) − target(p + F(p))| over the pixels F keeps inside the target;
+    inf when fewer than 20 % stay inside (a flow that leaves the image explains nothing)."""
+    warped = _warp(target.astype(np.float32), flow, cv2.BORDER_CONSTANT, -1.0)
+    inside = warped >= 0.0
+    if inside.mean() < 0.2:
+        return math.inf
+    return float(np.median(np.abs(warped[inside] - host.astype(np.float32)[inside])))

@@ -15,6 +15,7 @@ cleanly and is idempotent.
 
 from __future__ import annotations
 
+import inspect
 import logging
 import queue
 import threading
@@ -38,6 +39,8 @@ class FlowWorker:
         self.source = source
         self.budget_ms = float(budget_ms)
         self._split = hasattr(source, "encode") and hasattr(source, "decode")
+        self._takes_prior = (not self._split and hasattr(source, "predict")
+                             and "prior" in inspect.signature(source.predict).parameters)
         self._keyframes: dict[int, Any] = {}
         self._recent: OrderedDict[int, Any] = OrderedDict()
         self._recent_max = max(1, int(recent_frames))
@@ -53,14 +56,18 @@ class FlowWorker:
     # ---------------------------------------------------------------- caller side
 
     def submit(
-        self, frame_id: int, image: np.ndarray, reference_id: int | None
+        self, frame_id: int, image: np.ndarray, reference_id: int | None, prior: Any = None
     ) -> Future[FlowField | None]:
         """Encode ``image`` and, when ``reference_id`` is a cached keyframe, decode the
-        reference→frame flow. The future holds the FlowField (None without reference)."""
+        reference→frame flow. The future holds the FlowField (None without reference).
+
+        ``prior`` (a :class:`~flownorm_vo.flow.prior.MotionPrior`) goes to sources whose
+        ``predict`` takes one (DIS); the network source ignores it.
+        """
         if self._closed:
             raise RuntimeError("FlowWorker is closed")
         fut: Future[FlowField | None] = Future()
-        self._tasks.put(("frame", frame_id, image, reference_id, fut))
+        self._tasks.put(("frame", frame_id, image, (reference_id, prior), fut))
         return fut
 
     def promote(self, frame_id: int) -> None:
@@ -112,9 +119,11 @@ class FlowWorker:
         self.encodes += 1
         return self.source.encode(image) if self._split else image
 
-    def _decode(self, host: Any, target: Any) -> FlowField:
+    def _decode(self, host: Any, target: Any, prior: Any) -> FlowField:
         if self._split:
             return self.source.decode(host, target)
+        if prior is not None and self._takes_prior:
+            return self.source.predict(host, target, prior=prior)
         return self.source.predict(host, target)
 
     def _loop(self) -> None:
@@ -122,7 +131,8 @@ class FlowWorker:
             task = self._tasks.get()
             if task is _STOP:
                 return
-            kind, frame_id, image, reference_id, fut = task
+            kind, frame_id, image, ref, fut = task
+            reference_id, prior = ref if kind == "frame" else (None, None)
             if kind == "promote":
                 with self._lock:
                     if frame_id in self._recent:
@@ -143,7 +153,7 @@ class FlowWorker:
                     while len(self._recent) > self._recent_max:
                         self._recent.popitem(last=False)
                     host = self._keyframes.get(reference_id) if reference_id is not None else None
-                flow = self._decode(host, features) if host is not None else None
+                flow = self._decode(host, features, prior) if host is not None else None
                 fut.set_result(flow)
             except BaseException as exc:  # surfaces in the caller's wait()
                 fut.set_exception(exc)
