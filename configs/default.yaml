@@ -122,6 +122,10 @@ mapping:
   ba_lambda: 0.01
   ba_marginalize: true
   ba_marg_weight: 0.25
+  ba_marginalize_points: true
+  ba_marg_min_res: 3
+  ba_marg_min_idepth_h: 50.0
+  ba_fej: true
 evaluation:
   align: sim3
   max_time_diff: 0.01

@@ -140,6 +140,22 @@ class MappingConfig:
         True, "fold keyframes leaving the window into a prior (first-estimate Jacobians)"
     )
     ba_marg_weight: float = option(0.25, "weight of marginalised residuals (DSO 0.5²)", low=0.0)
+    ba_marginalize_points: bool = option(
+        True, "fold inlier points leaving the newest keyframe's view into the prior (DSO "
+        "flagPointsForRemoval); others are dropped. Needs ba_marginalize"
+    )
+    ba_marg_min_res: int = option(
+        3, "good residuals a leaving point needs to be marginalised (DSO "
+        "minGoodActiveResForMarg)", low=1
+    )
+    ba_marg_min_idepth_h: float = option(
+        50.0, "inverse-depth Hessian a leaving point needs to be marginalised (DSO "
+        "minIdepthH_marg)", low=0.0
+    )
+    ba_fej: bool = option(
+        True, "first-estimate Jacobians: live residuals of frames in the prior are "
+        "linearised at the prior's linearisation point (keeps the gauge null space)"
+    )
 
 
 @dataclass

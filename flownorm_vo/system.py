@@ -355,13 +355,17 @@ class Mapper:
         return activated
 
     def prune_out_of_view(self, newest: Keyframe, margin: float = 2.0) -> int:
-        """Move active points that leave the newest keyframe's view into the map.
+        """Remove active points that leave the newest keyframe's view from the window.
 
-        DSO marginalises such points (``flagPointsForRemoval``); keeping them would count
-        against the point density and starve the tracker of visible points.
+        As DSO's ``flagPointsForRemoval``: with the BA and ``ba_marginalize`` on
+        (``ba_marginalize_points``), the inliers among them are marginalised into the BA's
+        prior first (:meth:`~flownorm_vo.backend.optimizer.WindowBA.marginalize_points`)
+        and go to the map, the others are dropped; otherwise all move to the map. Keeping
+        them would count against the point density and starve the tracker of visible
+        points.
         """
         T_new_world = np.linalg.inv(newest.T_world_cam)
-        removed = 0
+        leaving: dict[int, np.ndarray] = {}
         for kf in self.window:
             a = kf.active
             if kf is newest or len(a) == 0:
@@ -369,10 +373,23 @@ class Mapper:
             u, v, d = self._transfer(a.u, a.v, a.idepth, T_new_world @ kf.T_world_cam)
             keep = (np.isfinite(u) & np.isfinite(v) & (d > 0) & (u >= margin) & (v >= margin)
                     & (u < self.width - 1 - margin) & (v < self.height - 1 - margin))
-            if keep.all():
+            if not keep.all():
+                leaving[kf.frame_index] = ~keep
+        if not leaving:
+            return 0
+        ba = getattr(self, "_ba", None)
+        marg = None
+        if ba is not None and getattr(self.cfg, "bundle_adjustment", True):
+            marg = ba.marginalize_points(self.window, leaving)
+        removed = 0
+        for kf in self.window:
+            gone = leaving.get(kf.frame_index)
+            if gone is None:
                 continue
-            gone = ~keep
-            self.map_points.append(self._world(kf)[gone])
+            a = kf.active
+            to_map = gone if marg is None else marg[kf.frame_index]
+            self.map_points.append(self._world(kf)[to_map])
+            keep = ~gone
             kf.active = ActivePoints(a.u[keep], a.v[keep], a.idepth[keep])
             removed += int(gone.sum())
         return removed

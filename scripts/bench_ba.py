@@ -2,13 +2,17 @@
 
     python scripts/bench_ba.py kernels [--frames 7 --points 2000]
     python scripts/bench_ba.py ate SEQ [SEQ ...] [--skip 1 4] [--method dso]
+    python scripts/bench_ba.py ablate SEQ [SEQ ...] [--skip 1 4] [--method dso]
 
 ``kernels`` renders a textured plane from F keyframes (640×480), perturbs poses and inverse
 depths and times one LM iteration (linearise + Schur + solve + back-substitution) and a
 whole per-keyframe optimisation (``WindowBA.optimize``: build, thresholds, ≤ 6 iterations,
 outliers, write-back) after a warm-up call. ``ate`` runs the VO on rendered sequences with
 ``mapping.bundle_adjustment`` on and off and prints ATE (Sim3, % of length) and the BA time
-per keyframe measured in the run.
+per keyframe measured in the run. ``ablate`` runs them with the BA on and point
+marginalisation (``mapping.ba_marginalize_points``) / first-estimate Jacobians
+(``mapping.ba_fej``) on and off. ``kernels`` also times a window with a marginalisation
+prior (FEJ on and off) and one ``marginalize_points`` call.
 """
 
 from __future__ import annotations
@@ -99,6 +103,43 @@ def bench_kernels(F: int, n_points: int, repeat: int) -> None:
     print(f"whole optimisation per keyframe: {1e3 * np.median(totals):.1f} ms median "
           f"(max {1e3 * np.max(totals):.1f}), iterations {its}; last rmse "
           f"{res.rmse_start:.2f} -> {res.rmse_end:.2f}")
+    bench_with_prior(F, n_points, repeat)
+
+
+def bench_with_prior(F: int, n_points: int, repeat: int) -> None:
+    """The same window with a marginalisation prior: F + 1 keyframes optimised, the first
+    marginalised, a quarter of the points of the next leaving (``marginalize_points``), the
+    frames moved a little, then the F-keyframe window optimised (FEJ on and off)."""
+    per = n_points // F
+    for fej in (True, False):
+        totals, its, t_pts, n_pts = [], [], [], []
+        for r in range(max(3, repeat // 3)):
+            kfs = make_window(F + 1, per * (F + 1), seed=100 + r)
+            ba = WindowBA(SimpleNamespace(ba_fej=fej), K)
+            ba.optimize(kfs)
+            ba.marginalize_frame(kfs, kfs[0])
+            window = kfs[1:]
+            host = window[0]
+            mask = np.zeros(len(host.active), bool)
+            mask[: len(mask) // 4] = True
+            t0 = time.perf_counter()
+            out = ba.marginalize_points(window, {host.frame_index: mask})
+            t_pts.append(time.perf_counter() - t0)
+            n_pts.append(int(out[host.frame_index].sum()))
+            keep = ~mask
+            a = host.active
+            a.u, a.v, a.idepth = a.u[keep], a.v[keep], a.idepth[keep]
+            rng = np.random.default_rng(r)
+            for kf in window[1:]:
+                kf.T_world_cam = kf.T_world_cam @ se3_exp(rng.normal(0, 0.002, 6))
+            t0 = time.perf_counter()
+            res = ba.optimize(window)
+            totals.append(time.perf_counter() - t0)
+            its.append(res.iterations)
+        print(f"with prior on {ba.prior.n_frames} frames, ba_fej={fej}: whole optimisation "
+              f"{1e3 * np.median(totals):.1f} ms median (max {1e3 * np.max(totals):.1f}), "
+              f"iterations {its}; marginalize_points of {n_pts} points "
+              f"{1e3 * np.median(t_pts):.1f} ms median")
 
 
 def bench_ate(seqs: list[str], skips: list[int], method: str) -> None:
@@ -134,6 +175,56 @@ def bench_ate(seqs: list[str], skips: list[int], method: str) -> None:
     opt.WindowBA.optimize = orig
 
 
+#: ``ablate`` variants: (label, mapping overrides)
+VARIANTS = [
+    ("points+fej", []),
+    ("points", ["mapping.ba_fej=false"]),
+    ("fej", ["mapping.ba_marginalize_points=false"]),
+    ("neither", ["mapping.ba_marginalize_points=false", "mapping.ba_fej=false"]),
+]
+
+
+def bench_ablate(seqs: list[str], skips: list[int], method: str) -> None:
+    """ATE and BA ms per keyframe with point marginalisation / FEJ on and off (BA on)."""
+    from flownorm_vo.backend import optimizer as opt
+    from flownorm_vo.config import load_config
+    from flownorm_vo.run import run_sequence
+
+    times: dict[str, list[float]] = {"optimize": [], "marginalize_points": []}
+    origs = {name: getattr(opt.WindowBA, name) for name in times}
+
+    def wrap(name):
+        def timed(self, *a, **k):
+            t0 = time.perf_counter()
+            out = origs[name](self, *a, **k)
+            times[name].append(time.perf_counter() - t0)
+            return out
+        return timed
+
+    for name in times:
+        setattr(opt.WindowBA, name, wrap(name))
+    print(f"{'sequence':24s} skip  {'variant':11s} ATE %   losses  BA ms/KF (median, max)  "
+          f"pt-marg ms (median)")
+    try:
+        for seq in seqs:
+            for skip in skips:
+                for label, ov in VARIANTS:
+                    for v in times.values():
+                        v.clear()
+                    cfg = load_config(None, [f"method={method}", f"dataset.skip={skip}", *ov])
+                    with tempfile.TemporaryDirectory() as out:
+                        summ = run_sequence(seq, cfg, out, progress=False)
+                    ate = float(summ.get("metrics", {}).get("ate_percent", float("nan")))
+                    t = np.array(times["optimize"][1:] or [np.nan]) * 1e3
+                    tm = np.array(times["marginalize_points"][1:] or [np.nan]) * 1e3
+                    print(f"{seq[-24:]:24s} {skip:4d}  {label:11s} {ate:6.3f}  "
+                          f"{summ.get('losses', 0):6d}  {np.median(t):7.1f}, {t.max():7.1f}"
+                          f"        {np.median(tm):6.1f}")
+    finally:
+        for name, f in origs.items():
+            setattr(opt.WindowBA, name, f)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -145,9 +236,15 @@ def main() -> None:
     a.add_argument("seqs", nargs="+")
     a.add_argument("--skip", type=int, nargs="+", default=[1, 4])
     a.add_argument("--method", default="dso")
+    b = sub.add_parser("ablate")
+    b.add_argument("seqs", nargs="+")
+    b.add_argument("--skip", type=int, nargs="+", default=[1, 4])
+    b.add_argument("--method", default="dso")
     args = ap.parse_args()
     if args.cmd == "kernels":
         bench_kernels(args.frames, args.points, args.repeat)
+    elif args.cmd == "ablate":
+        bench_ablate(args.seqs, args.skip, args.method)
     else:
         bench_ate(args.seqs, args.skip, args.method)
 

@@ -85,12 +85,27 @@ def problem(seed: int = 0, F: int = 3, n_per: int = 25) -> tuple[WindowProblem, 
     return prob, kfs
 
 
-def test_linearize_kernel_matches_numpy_twin() -> None:
+@pytest.mark.parametrize("fej", [False, True])
+def test_linearize_kernel_matches_numpy_twin(fej: bool) -> None:
     prob, _ = problem(1)
     prob.idepth *= np.random.default_rng(2).uniform(0.95, 1.05, prob.n_points)
+    T_lin = prob.T_cw.copy()
+    if fej:  # Jacobians at other (first-estimate) poses than the residuals
+        rng = np.random.default_rng(3)
+        for f in range(prob.n_frames):
+            T_lin[f] = se3_exp(np.r_[rng.normal(0, 0.02, 3), rng.normal(0, 0.01, 3)]) @ T_lin[f]
     out = linearize_window(prob.u, prob.v, prob.idepth, prob.host, prob.color, prob.weight,
-                           prob.img3, prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0, True)
-    twin = ref.linearize_window_reference(prob, 9.0)
+                           prob.img3, prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0, True,
+                           T_lin)
+    twin = ref.linearize_window_reference(prob, 9.0, T_lin=T_lin if fej else None)
+    if fej:  # the Jacobians moved, the residuals (energies, states) did not
+        plain = linearize_window(prob.u, prob.v, prob.idepth, prob.host, prob.color,
+                                 prob.weight, prob.img3, prob.T_cw, prob.aff, prob.energy_th,
+                                 prob.cam, 9.0, True, prob.T_cw)
+        assert (plain[0] == out[0]).all()
+        np.testing.assert_array_equal(plain[1], out[1])
+        assert np.abs(plain[2] - out[2]).max() > 1e-3 * np.abs(plain[2]).max()
+        assert np.abs(plain[6] - out[6]).max() > 1e-3 * np.abs(plain[6]).max()
     assert (out[0] == twin[0]).all()
     assert (out[0] == PAIR_IN).sum() > 0.8 * prob.n_points * 2
     for a, b in zip(out[1:], twin[1:], strict=True):

@@ -20,6 +20,12 @@ pair is linearised in *relative* parameters x_rel = (δ_rel (6), a, b):
 (``T_th ← T_th·exp(−δ_h) = exp(−Ad(T_th) δ_h)·T_th``), so per pair only the 8×8 block
 ``Σ J_relᵀ W J_rel`` is accumulated and mapped to host/target blocks once per pair.
 
+First-estimate Jacobians (``T_lin``): the geometric part of the pose and inverse-depth
+Jacobians (normalised coordinates, ρ/q_z, t_th) may be evaluated at other poses than the
+residual (DSO evaluates them at each frame's linearisation point); the image gradient and
+r stay at the current projection. With the host map built from the same poses, every
+pair's Jacobian then annihilates the gauge directions at those poses exactly.
+
 Pair states (``PAIR_*``): a pair whose pattern leaves the image or lands behind the camera
 is OOB; a pair whose energy ``Σ_k E_k`` exceeds ``max(th_h, th_t)`` (DSO frameEnergyTH) or
 whose ``Σ W_k |∇I_k|²`` is below 2 is an OUTLIER: it is left out of the normal equations
@@ -94,12 +100,20 @@ def linearize_window(
     cam: np.ndarray,
     huber: float,
     with_jacobians: bool,
+    T_lin: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Residuals of all (point, target) pairs of the window, optionally linearised.
 
     pu, pv, idepth: (N,) float64 host pixels and inverse depths; host: (N,) int64 slot;
     color, weight: (N, 8) float64 host pattern intensities and gradient weights; img3:
     (F, H, W, 3) float32; T_cw (F, 4, 4); aff (F, 2); energy_th (F,) per-frame thresholds.
+
+    ``T_lin`` (F, 4, 4): the poses at which the *geometric* Jacobians are evaluated
+    (first-estimate Jacobians, DSO's ``PRE_RTll_0``/``PRE_tTll_0``): the pose and inverse
+    depth columns use the projection through ``T_lin[t]·T_lin[h]⁻¹`` (with the current ρ),
+    the image gradient and the residual the current projection. ``T_lin = T_cw``: plain
+    Gauss–Newton. The host map that turns these columns into absolute host blocks must
+    then be built from ``T_lin`` too (``relative_pieces(T_lin, aff)``).
 
     Returns ``(state (N, F) int8, energy (N, F), H_rel (F, F, 8, 8), b_rel (F, F, 8),
     H_dd (N,), b_d (N,), H_fd (N, F, 8))``: per-pair state and counted energy; per ordered
@@ -120,8 +134,11 @@ def linearize_window(
     b_d = np.zeros(n)
     H_fd = np.zeros((n, F, NF))
     T_rel, _ = relative_pieces(T_cw, aff)
+    T_rl, _ = relative_pieces(T_lin, aff)
     RKi = np.empty((3, 3))
     tt = np.empty(3)
+    RKl = np.empty((3, 3))
+    tl = np.empty(3)
     rk = np.empty(NPAT)
     Wk = np.empty(NPAT)
     Jk = np.empty((NPAT, NF))
@@ -139,6 +156,12 @@ def linearize_window(
                 RKi[i, 1] = T[i, 1] / fy
                 RKi[i, 2] = T[i, 2] - T[i, 0] * cx / fx - T[i, 1] * cy / fy
                 tt[i] = T[i, 3]
+            Tl = T_rl[h, t]
+            for i in range(3):
+                RKl[i, 0] = Tl[i, 0] / fx
+                RKl[i, 1] = Tl[i, 1] / fy
+                RKl[i, 2] = Tl[i, 2] - Tl[i, 0] * cx / fx - Tl[i, 1] * cy / fy
+                tl[i] = Tl[i, 3]
             ea = math.exp(aff[t, 0] - aff[h, 0])
             bh = aff[h, 1]
             bt = aff[t, 1]
@@ -176,7 +199,19 @@ def linearize_window(
                 Wk[k] = w * w * hw
                 wgrad += Wk[k] * g2
                 if with_jacobians:
-                    j0, j1, j2, j3, j4, j5 = pose_jacobian(gx, gy, xn, yn, rho * iz, fx, fy)
+                    # geometry at the linearisation point (the current one if behind)
+                    lz = RKl[2, 0] * uk + RKl[2, 1] * vk + RKl[2, 2] + tl[2] * rho
+                    if lz > 0.0:
+                        lx = RKl[0, 0] * uk + RKl[0, 1] * vk + RKl[0, 2] + tl[0] * rho
+                        ly = RKl[1, 0] * uk + RKl[1, 1] * vk + RKl[1, 2] + tl[1] * rho
+                        liz = 1.0 / lz
+                        lxn = lx * liz
+                        lyn = ly * liz
+                        l0, l1, l2 = tl[0], tl[1], tl[2]
+                    else:
+                        liz, lxn, lyn = iz, xn, yn
+                        l0, l1, l2 = tt[0], tt[1], tt[2]
+                    j0, j1, j2, j3, j4, j5 = pose_jacobian(gx, gy, lxn, lyn, rho * liz, fx, fy)
                     Jk[k, 0] = j0
                     Jk[k, 1] = j1
                     Jk[k, 2] = j2
@@ -185,7 +220,7 @@ def linearize_window(
                     Jk[k, 5] = j5
                     Jk[k, 6] = -ea * (color[p, k] - bh)
                     Jk[k, 7] = -1.0
-                    jd[k] = (gx * fx * (tt[0] - xn * tt[2]) + gy * fy * (tt[1] - yn * tt[2])) * iz
+                    jd[k] = (gx * fx * (l0 - lxn * l2) + gy * fy * (l1 - lyn * l2)) * liz
             if oob:
                 state[p, t] = PAIR_OOB
                 energy[p, t] = th

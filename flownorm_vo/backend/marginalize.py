@@ -25,6 +25,12 @@ expressed in the tangent space at x0 (left increment, as the BA's steps) — its
 (half) ``H_M Δ + b_M`` and Hessian ``H_M`` (the BA's step, a left increment at x, is
 added to Δ to first order, as in DSO).
 
+Points that leave the window's view (:func:`marginalize_points`, DSO
+``marginalizePointsF``): their residuals at the current state (Jacobians of prior frames
+at x0), inverse depths eliminated, weighted by ``marg_weight``, the gradient moved to x0
+(``b − H·(x ⊟ x0)``) and added to the prior; frames new to the prior enter at their
+current state.
+
 Convention:
     the energy scale of the BA (``E ≈ E0 + 2bᵀx + xᵀHx``, ``H = JᵀWJ``, ``b = JᵀWr``);
     frame block f = rows 8f..8f+7 = (v, ω, A, B); poses ``T_cw`` world→camera.
@@ -38,7 +44,7 @@ import numpy as np
 
 from flownorm_vo.backend.linearize import NF, linearize_window, relative_pieces
 from flownorm_vo.backend.schur import accumulate_frames, schur_complement
-from flownorm_vo.backend.window import WindowProblem
+from flownorm_vo.backend.window import WindowProblem, lin_poses
 from flownorm_vo.geometry.lie import se3_adjoint, se3_exp, se3_log
 
 #: gauge freedoms of monocular VO: SE(3) (6) + scale (1)
@@ -231,7 +237,8 @@ def sub_problem(prob: WindowProblem, frames: list[int] | None,
             prob.energy_th.copy(), np.ascontiguousarray(prob.u[points]),
             np.ascontiguousarray(prob.v[points]), np.ascontiguousarray(prob.idepth[points]),
             np.ascontiguousarray(prob.host[points]), np.ascontiguousarray(prob.color[points]),
-            np.ascontiguousarray(prob.weight[points]), prob.anchor)
+            np.ascontiguousarray(prob.weight[points]), prob.anchor,
+            None if prob.T_fej is None else prob.T_fej.copy())
     remap = np.full(prob.n_frames, -1, np.int64)
     remap[np.asarray(frames)] = np.arange(len(frames))
     host = remap[prob.host[points]]
@@ -240,17 +247,20 @@ def sub_problem(prob: WindowProblem, frames: list[int] | None,
         prob.aff[frames].copy(), prob.aff_prior[frames].copy(), prob.energy_th[frames].copy(),
         np.ascontiguousarray(prob.u[points]), np.ascontiguousarray(prob.v[points]),
         np.ascontiguousarray(prob.idepth[points]), np.ascontiguousarray(host),
-        np.ascontiguousarray(prob.color[points]), np.ascontiguousarray(prob.weight[points]), 0)
+        np.ascontiguousarray(prob.color[points]), np.ascontiguousarray(prob.weight[points]), 0,
+        None if prob.T_fej is None else prob.T_fej[frames].copy())
 
 
 def reduced_data_system(prob: WindowProblem, huber: float) -> tuple[np.ndarray, np.ndarray]:
     """Undamped frame system of all IN residuals of ``prob`` with its points eliminated:
-    ``(H_FF − H_Fd H_dd⁻¹ H_dF (8F, 8F), b_F − H_Fd H_dd⁻¹ b_d (8F,))`` (no priors)."""
+    ``(H_FF − H_Fd H_dd⁻¹ H_dF (8F, 8F), b_F − H_Fd H_dd⁻¹ b_d (8F,))`` (no priors);
+    residuals at the state, Jacobians at :func:`.window.lin_poses` (``prob.T_fej``)."""
+    T_lin = lin_poses(prob, prob.T_cw)
     out = linearize_window(prob.u, prob.v, prob.idepth, prob.host, prob.color, prob.weight,
                            prob.img3, prob.T_cw, prob.aff, prob.energy_th, prob.cam, huber,
-                           True)
+                           True, T_lin)
     state, _, H_rel, b_rel, H_dd, b_d, H_fd = out
-    _, M = relative_pieces(prob.T_cw, prob.aff)
+    _, M = relative_pieces(T_lin, prob.aff)
     H, b = accumulate_frames(H_rel, b_rel, M)
     S, s = schur_complement(prob.host, state, H_fd, H_dd, b_d, M)
     return H - S, b - s
@@ -296,6 +306,7 @@ def marginalization_system(prob: WindowProblem, victim: int, huber: float,
                 continue
             sub = sub_problem(prob, None, pts)
             sub.T_cw = single_target_poses(prob.T_cw, h, victim)
+            sub.T_fej = None  # evaluated at prob's state (its frames are at x0 already)
             Hs, bs = reduced_data_system(sub, huber)
             rows = frame_blocks(np.array([h, victim]))
             H[np.ix_(rows, rows)] += Hs[np.ix_(rows, rows)]
@@ -356,3 +367,57 @@ def marginalize_into_prior(
         return MarginalPrior.empty()
     return MarginalPrior(ids, np.array(T0, np.float64), np.array(a0, np.float64),
                          H_r[np.ix_(rows, rows)].copy(), b_r[rows].copy())
+
+
+# ------------------------------------------------------------------------- points that leave
+def marginalize_points(
+    prior: MarginalPrior,
+    prob: WindowProblem,
+    frame_ids: list[int],
+    points: np.ndarray,
+    huber: float,
+    marg_weight: float,
+    fej: bool = True,
+) -> MarginalPrior:
+    """The prior after marginalising the points ``points`` (index array) of ``prob``.
+
+    ``prob`` is at the current state. The points' IN residuals (all their targets) are
+    linearised there — the residual at the current state, the geometric Jacobians of
+    frames already in the prior at their x0 (``fej``; DSO ``fixLinearizationF``) — their
+    inverse depths are Schur-complemented out and the result, weighted by ``marg_weight``,
+    is moved to the prior's parameterisation: with Δc = x ⊟ x0 of the prior frames the
+    quadratic ``dxᵀH dx + 2bᵀdx`` in the step dx ≈ Δ − Δc becomes ``ΔᵀHΔ + 2(b − HΔc)ᵀΔ``.
+    Host and target frames new to the prior enter with their current state as x0 (Δc = 0).
+    The frames keep their slot order of ``prob`` (``frame_ids``).
+    """
+    F = prob.n_frames
+    sub = sub_problem(prob, None, np.asarray(points, np.int64))
+    sub.T_fej = None
+    term = PriorTerm.for_window(prior, frame_ids) if prior.n_frames else None
+    if fej and term is not None:
+        sub.T_fej = np.full((F, 4, 4), np.nan)
+        sub.T_fej[term.slots] = term.T_cw0
+    H, b = reduced_data_system(sub, huber)
+    H = 0.5 * (H + H.T) * marg_weight
+    b = b * marg_weight
+    in_prior = np.zeros(F, bool)
+    if term is not None:
+        b = b - H @ term.delta(prob.T_cw, prob.aff)
+        H += term.H
+        b += term.b
+        in_prior[term.slots] = True
+    blocks = H.reshape(F, NF, F, NF)
+    has_info = np.abs(blocks).sum((1, 2, 3)) > 0
+    sel = [f for f in range(F) if has_info[f] or in_prior[f]]
+    if not sel:
+        return MarginalPrior.empty()
+    rows = frame_blocks(np.array(sel, np.int64))
+    ids, T0, a0 = [], [], []
+    for f in sel:
+        fid = frame_ids[f]
+        k = prior.index(fid)
+        ids.append(fid)
+        T0.append(prior.T_cw0[k] if k is not None else prob.T_cw[f])
+        a0.append(prior.aff0[k] if k is not None else prob.aff[f])
+    return MarginalPrior(ids, np.array(T0, np.float64), np.array(a0, np.float64),
+                         H[np.ix_(rows, rows)].copy(), b[rows].copy())

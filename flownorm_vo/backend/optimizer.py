@@ -19,7 +19,13 @@ Brightness stays held by the affine priors.
 
 Marginalisation prior (:mod:`.marginalize`): ``H_M`` is added to the frame block and
 ``H_M Δ + b_M`` (Δ = state − x0 in the tangent space at x0, FEJ) to the gradient; its energy
-``Δᵀ H_M Δ + 2 b_Mᵀ Δ`` counts in the accept/reject test.
+``Δᵀ H_M Δ + 2 b_Mᵀ Δ`` counts in the accept/reject test. With ``fej`` (``ba_fej``) the
+live residuals' geometric Jacobians (and host maps) of the frames in the prior are
+evaluated at the prior's x0 (``WindowProblem.T_fej``), so that prior + live Hessian share
+the gauge null space ``gauge_null_space(T_lin)``, which the null-space gauge then uses.
+
+Points leaving the view are folded in by :meth:`WindowBA.marginalize_points` (inliers)
+before the mapper removes them.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -37,6 +44,7 @@ from flownorm_vo.backend.marginalize import (
     PriorTerm,
     gauge_null_space,
     marginalize_into_prior,
+    marginalize_points,
     sub_problem,
 )
 from flownorm_vo.backend.schur import accumulate_frames, back_substitute, schur_complement
@@ -48,11 +56,22 @@ from flownorm_vo.backend.window import (
     frame_energy_threshold,
     linearize,
     outlier_points,
+    point_quality,
     write_back,
 )
 from flownorm_vo.geometry.lie import se3_exp
 
 log = logging.getLogger(__name__)
+
+
+def fej_poses(prior: MarginalPrior, window_ids: list[int]) -> np.ndarray:
+    """(F, 4, 4) ``WindowProblem.T_fej`` of a window: the prior's x0 poses on the slots of
+    its frames, NaN (follow the state) on the others."""
+    T = np.full((len(window_ids), 4, 4), np.nan)
+    for k, fid in enumerate(prior.frame_ids):
+        if fid in window_ids:
+            T[window_ids.index(fid)] = prior.T_cw0[k]
+    return T
 
 
 def scale_null_vector(T_cw: np.ndarray, anchor: int) -> np.ndarray:
@@ -70,8 +89,9 @@ def scale_null_vector(T_cw: np.ndarray, anchor: int) -> np.ndarray:
 def frame_system(
     prob: WindowProblem, lin: Linearization, affine_prior: tuple[float, float]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Undamped ``(H_FF, b_F)`` with the affine priors, and the host maps M (F, F, 8, 8)."""
-    _, M = relative_pieces(prob.T_cw, prob.aff)
+    """Undamped ``(H_FF, b_F)`` with the affine priors, and the host maps M (F, F, 8, 8)
+    (built at the poses the Jacobians of ``lin`` belong to: FEJ, see ``lin_poses``)."""
+    _, M = relative_pieces(prob.T_cw if lin.T_lin is None else lin.T_lin, prob.aff)
     H, b = accumulate_frames(lin.H_rel, lin.b_rel, M)
     da = prob.aff - prob.aff_prior
     for f in range(prob.n_frames):
@@ -142,7 +162,7 @@ def _solve_nullspace_gauge(
     """Frame solve with the weak gauge prior and the orthogonalised step (see module doc)."""
     # frames without any residual (empty rows) get an identity block: zero step
     empty = np.abs(A).sum(1) == 0.0
-    N = gauge_null_space(prob.T_cw)
+    N = gauge_null_space(prob.T_cw if lin.T_lin is None else lin.T_lin)  # FEJ: at x_lin
     N[empty] = 0.0
     U, sv, _ = np.linalg.svd(N, full_matrices=False)
     Q = U[:, sv > 1e-9 * max(float(sv[0]), 1e-300)] if sv.size else U[:, :0]
@@ -263,6 +283,13 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
     return res, lin
 
 
+def _subset(active: Any, idx: np.ndarray) -> Any:
+    """``ActivePoints`` of the points ``idx`` of ``active`` (copies)."""
+    from flownorm_vo.system import ActivePoints
+
+    return ActivePoints(active.u[idx].copy(), active.v[idx].copy(), active.idepth[idx].copy())
+
+
 class WindowBA:
     """The mapper's bundle adjustment: bookkeeping across keyframes + one call per keyframe.
 
@@ -280,6 +307,7 @@ class WindowBA:
         self.prior = MarginalPrior.empty()
         self.last: OptimizeResult | None = None
         self.last_marg_ms: float = 0.0
+        self.last_marg_points_ms: float = 0.0
         # the last optimised problem (frame ids, problem, surviving points): the next
         # marginalisation reuses its host patterns and stacked images when nothing changed
         self._last_problem: tuple[list[int], WindowProblem, np.ndarray] | None = None
@@ -326,6 +354,7 @@ class WindowBA:
         ids = [kf.frame_index for kf in frames]
         self.prior = self.prior.keep(ids)
         prob = self._problem_for(frames)
+        prob.T_fej = None  # evaluated at x0 directly (below), no separate Jacobian poses
         if fej:
             for k, fid in enumerate(self.prior.frame_ids):
                 slot = ids.index(fid)
@@ -338,6 +367,59 @@ class WindowBA:
         log.debug("marginalised keyframe %d: prior on %d frames, %.1f ms",
                   victim.frame_index, self.prior.n_frames, self.last_marg_ms)
         return True
+
+    def marginalize_points(self, window: list[Any],
+                           leaving: dict[int, np.ndarray]) -> dict[int, np.ndarray] | None:
+        """Fold points that leave the window into the prior (DSO ``flagPointsForRemoval``
+        + ``marginalizePointsF``); call before they are removed from their hosts.
+
+        ``leaving``: per host ``frame_index`` a bool mask over its ``active`` points. Only
+        keyframes that have been through a BA take part (the newest is left out). A leaving
+        point is marginalised if it is an inlier at the current state — at least
+        ``marg_min_res`` IN residuals and an inverse-depth Hessian above
+        ``marg_min_idepth_h`` — else dropped (no information kept). Returns per host the
+        mask of the points that were marginalised, or None when point marginalisation is
+        off (then nothing is decided here).
+        """
+        s = self.settings
+        if not (s.enabled and s.marginalize and s.marginalize_points):
+            return None
+        t0 = time.perf_counter()
+        frames = [kf for kf in window if kf.frame_index in self.energy_th]
+        ids = [kf.frame_index for kf in frames]
+        out = {fid: np.zeros(len(m), bool) for fid, m in leaving.items()}
+        if len(frames) < 2 or not any(np.any(leaving.get(i, False)) for i in ids):
+            return out
+        self.prior = self.prior.keep(ids)
+        sel = {i: np.flatnonzero(leaving[i]) if i in leaving else np.zeros(0, np.int64)
+               for i in ids}
+        proxies = [SimpleNamespace(frame_index=kf.frame_index, T_world_cam=kf.T_world_cam,
+                                   affine=kf.affine, pyramid=kf.pyramid,
+                                   active=_subset(kf.active, sel[kf.frame_index]))
+                   for kf in frames]
+        th = np.array([self.energy_th[i] for i in ids])
+        aff_prior = np.stack([self.aff_prior.get(kf.frame_index, np.asarray(kf.affine))
+                              for kf in frames]).astype(np.float64)
+        prob, kept = build_window(proxies, self.K, th, aff_prior)
+        if s.fej and self.prior.n_frames:
+            prob.T_fej = fej_poses(self.prior, ids)
+        lin = linearize(prob, s.huber, True)
+        n_in, _ = point_quality(lin)
+        inlier = (n_in >= s.marg_min_res) & (lin.H_dd > s.marg_min_idepth_h)
+        if inlier.any():
+            self.prior = marginalize_points(self.prior, prob, ids, np.flatnonzero(inlier),
+                                            s.huber, s.marg_weight, s.fej)
+        start = 0
+        for f, fid in enumerate(ids):
+            k = kept[f]
+            if fid in out and k.size:
+                out[fid][sel[fid][k]] = inlier[start:start + k.size]
+            start += k.size
+        self.last_marg_points_ms = 1e3 * (time.perf_counter() - t0)
+        log.debug("marginalised %d of %d leaving points: prior on %d frames, %.1f ms",
+                  int(inlier.sum()), prob.n_points, self.prior.n_frames,
+                  self.last_marg_points_ms)
+        return out
 
     def optimize(self, window: list[Any]) -> OptimizeResult | None:
         """Optimise the window in place (poses, affine, idepths) and drop outlier points."""
@@ -353,6 +435,14 @@ class WindowBA:
         prior = np.stack([self.aff_prior[kf.frame_index] for kf in window])
         prob, kept = build_window(window, self.K, th, prior)
         t1 = time.perf_counter()
+        term = None
+        if s.marginalize and self.prior.n_frames:
+            ids = [kf.frame_index for kf in window]
+            self.prior = self.prior.keep(ids)  # frames gone without marginalisation (reset)
+            if self.prior.n_frames:
+                term = PriorTerm.for_window(self.prior, ids)
+                if s.fej:  # live residuals of prior frames: Jacobians at x0
+                    prob.T_fej = fej_poses(self.prior, ids)
         lin = linearize(prob, s.huber, True, affine_prior=(s.affine_prior_a, s.affine_prior_b))
         if fresh:
             for f in fresh:
@@ -360,12 +450,6 @@ class WindowBA:
                 self.energy_th[window[f].frame_index] = float(prob.energy_th[f])
             lin = linearize(prob, s.huber, True,
                             affine_prior=(s.affine_prior_a, s.affine_prior_b))
-        term = None
-        if s.marginalize and self.prior.n_frames:
-            ids = [kf.frame_index for kf in window]
-            self.prior = self.prior.keep(ids)  # frames gone without marginalisation (reset)
-            if self.prior.n_frames:
-                term = PriorTerm.for_window(self.prior, ids)
         res, lin = optimize_problem(prob, s, lin, term)
         drop = outlier_points(lin, prob.idepth, s.min_good)
         res.removed = write_back(window, prob, kept, drop)

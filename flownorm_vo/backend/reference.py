@@ -89,25 +89,45 @@ def pair_states_reference(
 def linearize_window_reference(
     prob: WindowProblem, huber: float, T_cw: np.ndarray | None = None,
     aff: np.ndarray | None = None, idepth: np.ndarray | None = None,
+    T_lin: np.ndarray | None = None,
 ) -> tuple[np.ndarray, ...]:
-    """Numpy twin of ``linearize_window`` (with Jacobians): the same 7 outputs."""
+    """Numpy twin of ``linearize_window`` (with Jacobians): the same 7 outputs.
+
+    ``T_lin``: poses of the geometric Jacobians (None: ``T_cw``); projected separately
+    here (the pattern pieces at ``T_lin``) and combined with the image gradients at
+    ``T_cw``.
+    """
     T_cw = prob.T_cw if T_cw is None else T_cw
     aff = prob.aff if aff is None else aff
     idepth = prob.idepth if idepth is None else idepth
+    T_lin = T_cw if T_lin is None else T_lin
     P = pattern_residuals_reference(prob, T_cw, aff, idepth, huber)
     state, energy = pair_states_reference(prob, P)
     n, F = state.shape
-    fx, fy = prob.cam[:2]
+    fx, fy, cx, cy = prob.cam
+    # normalised coordinates, ρ/q_z and t_th at the linearisation poses
+    uk = prob.u[:, None] + PATTERN[None, :, 0]
+    vk = prob.v[:, None] + PATTERN[None, :, 1]
+    rays = np.stack([(uk - cx) / fx, (vk - cy) / fy, np.ones_like(uk)], -1)  # (N, 8, 3)
+    T_th = np.einsum("tij,njk->ntik", T_lin, np.linalg.inv(T_lin[prob.host]))  # (N, F, 4, 4)
+    q = np.einsum("ntij,nkj->ntki", T_th[..., :3, :3], rays) + \
+        T_th[:, :, None, :3, 3] * idepth[:, None, None, None]
+    t = np.broadcast_to(T_th[:, :, None, :3, 3], q.shape)
+    behind = ~(q[..., 2] > 0)  # fall back to the current projection (as the kernel)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iz = np.where(behind, P["iz"], 1.0 / q[..., 2])
+        xn = np.where(behind, P["xn"], q[..., 0] * iz)
+        yn = np.where(behind, P["yn"], q[..., 1] * iz)
+    if behind.any():
+        T_cur = np.einsum("tij,njk->ntik", T_cw, np.linalg.inv(T_cw[prob.host]))
+        t = np.where(behind[..., None], np.broadcast_to(T_cur[:, :, None, :3, 3], q.shape), t)
     J = np.zeros((n, F, 8, NF))
-    J[..., :6] = _pose_jac(P["gx"], P["gy"], P["xn"], P["yn"], idepth[:, None, None] * P["iz"],
-                           fx, fy)
+    J[..., :6] = _pose_jac(P["gx"], P["gy"], xn, yn, idepth[:, None, None] * iz, fx, fy)
     aff_h = aff[prob.host]
     J[..., 6] = -P["ea"] * (prob.color[:, None, :] - aff_h[:, 1][:, None, None])
     J[..., 7] = -1.0
-    T_th = np.einsum("tij,njk->ntik", T_cw, np.linalg.inv(T_cw[prob.host]))
-    t = T_th[..., :3, 3]  # (N, F, 3)
-    jd = (P["gx"] * fx * (t[..., 0:1] - P["xn"] * t[..., 2:3])
-          + P["gy"] * fy * (t[..., 1:2] - P["yn"] * t[..., 2:3])) * P["iz"]
+    jd = (P["gx"] * fx * (t[..., 0] - xn * t[..., 2])
+          + P["gy"] * fy * (t[..., 1] - yn * t[..., 2])) * iz
     m = (state == PAIR_IN)[..., None] * np.ones(8)
     W = np.where(m > 0, P["W"], 0.0)
     r = np.where(m > 0, P["r"], 0.0)

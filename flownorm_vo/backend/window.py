@@ -41,6 +41,14 @@ class BASettings:
     ("auto": "nullspace" while a marginalisation prior is present — no frame fixed, a weak
     prior on the 7 gauge directions + step orthogonalisation — else "anchor", the oldest
     keyframe fixed + the scale prior).
+
+    Points that leave (:meth:`.optimizer.WindowBA.marginalize_points`):
+    ``ba_marginalize_points`` (bool, True: points leaving the newest keyframe's view fold
+    into the prior when they are inliers, DSO ``flagPointsForRemoval``),
+    ``ba_marg_min_res`` (3, DSO minGoodActiveResForMarg: IN residuals an inlier needs),
+    ``ba_marg_min_idepth_h`` (50, DSO minIdepthH_marg: its inverse-depth Hessian), and
+    ``ba_fej`` (bool, True: the Jacobians of live residuals of frames in the prior are
+    evaluated at the prior's x0, so prior + live residuals keep the gauge null space).
     """
 
     enabled: bool = True
@@ -55,6 +63,10 @@ class BASettings:
     marg_weight: float = 0.25
     marg_other_residuals: bool = True
     gauge: str = "auto"
+    marginalize_points: bool = True
+    marg_min_res: int = 3
+    marg_min_idepth_h: float = 50.0
+    fej: bool = True
 
     def gauge_mode(self, has_prior: bool) -> str:
         """"anchor" or "nullspace" (``gauge`` "auto" resolved: nullspace iff a prior)."""
@@ -78,6 +90,11 @@ class BASettings:
             marg_other_residuals=bool(getattr(cfg, "ba_marg_other_residuals",
                                               d.marg_other_residuals)),
             gauge=str(getattr(cfg, "ba_gauge", d.gauge)),
+            marginalize_points=bool(getattr(cfg, "ba_marginalize_points",
+                                            d.marginalize_points)),
+            marg_min_res=int(getattr(cfg, "ba_marg_min_res", d.marg_min_res)),
+            marg_min_idepth_h=float(getattr(cfg, "ba_marg_min_idepth_h", d.marg_min_idepth_h)),
+            fej=bool(getattr(cfg, "ba_fej", d.fej)),
         )
 
 
@@ -94,6 +111,9 @@ class WindowProblem:
         u, v, idepth: (N,) float64 host pixels and inverse depths; host: (N,) int64 slots.
         color, weight: (N, 8) float64 host pattern intensities and gradient weights.
         anchor: slot whose 8 parameters are held fixed (the gauge: pose and brightness).
+        T_fej: None, or (F, 4, 4) fixed linearisation poses of the geometric Jacobians
+            (first-estimate Jacobians of frames in the marginalisation prior); rows that
+            are NaN follow the state (see :func:`lin_poses`).
     """
 
     cam: np.ndarray
@@ -109,6 +129,7 @@ class WindowProblem:
     color: np.ndarray
     weight: np.ndarray
     anchor: int = 0
+    T_fej: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -181,9 +202,23 @@ def build_window(
     return prob, kept
 
 
+def lin_poses(prob: WindowProblem, T_cw: np.ndarray) -> np.ndarray:
+    """(F, 4, 4) poses the Jacobians are evaluated at for the state ``T_cw``: the problem's
+    fixed first estimates (``T_fej``) where set, ``T_cw`` elsewhere."""
+    if prob.T_fej is None:
+        return T_cw
+    fixed = np.isfinite(prob.T_fej).all((1, 2))
+    if not fixed.any():
+        return T_cw
+    T = np.array(T_cw, np.float64, copy=True)
+    T[fixed] = prob.T_fej[fixed]
+    return T
+
+
 @dataclass
 class Linearization:
-    """Output of one :func:`linearize` call (see ``linearize_window`` for the fields)."""
+    """Output of one :func:`linearize` call (see ``linearize_window`` for the fields);
+    ``T_lin`` the poses its Jacobians (and host maps) belong to."""
 
     state: np.ndarray
     energy: np.ndarray
@@ -193,6 +228,7 @@ class Linearization:
     b_d: np.ndarray
     H_fd: np.ndarray
     total_energy: float
+    T_lin: np.ndarray | None = None
 
 
 def linearize(
@@ -204,7 +240,8 @@ def linearize(
     idepth: np.ndarray | None = None,
     affine_prior: tuple[float, float] = (0.0, 0.0),
 ) -> Linearization:
-    """Residuals (and normal-equation pieces) at the given or the problem's state.
+    """Residuals (and normal-equation pieces) at the given or the problem's state, the
+    Jacobians at :func:`lin_poses` (first estimates of the frames in ``prob.T_fej``).
 
     ``total_energy`` = Σ pair energies (OOB and outlier pairs at their threshold) + affine
     prior ``Σ_f w_A (A_f − A°_f)² + w_B (B_f − B°_f)²``.
@@ -212,14 +249,15 @@ def linearize(
     T_cw = prob.T_cw if T_cw is None else T_cw
     aff = prob.aff if aff is None else aff
     idepth = prob.idepth if idepth is None else idepth
+    T_lin = lin_poses(prob, T_cw)
     out = linearize_window(prob.u, prob.v, idepth, prob.host, prob.color, prob.weight,
                            prob.img3, T_cw, aff, prob.energy_th, prob.cam, huber,
-                           with_jacobians)
+                           with_jacobians, T_lin)
     state, energy = out[0], out[1]
     e = float(energy[state != PAIR_NONE].sum())
     da = aff - prob.aff_prior
     e += float(affine_prior[0] * (da[:, 0] ** 2).sum() + affine_prior[1] * (da[:, 1] ** 2).sum())
-    return Linearization(*out, total_energy=e)
+    return Linearization(*out, total_energy=e, T_lin=T_lin)
 
 
 def frame_energy_threshold(lin: Linearization, slot: int) -> float:
