@@ -49,10 +49,15 @@ tracker:
   max_affine_b: 200.0
   flownorm_levels: 2
   point_margin: 2
+  alignment: photometric
+  features: descriptor_fields
+  feature_huber_threshold: 0.5
+  feature_cutoff_threshold: 2.0
 tracking:
   rotation_tries: 26
   lost_rmse: 15.0
   lost_rmse_factor: 3.0
+  lost_rmse_features: 0.5
   flownorm_flowinit: true
 initializer:
   method: flow

@@ -114,6 +114,10 @@ class TrackingConfig:
         "frame's RMSE is a loss (DSO only checks finiteness)", low=0.0,
     )
     lost_rmse_factor: float = option(3.0, "see lost_rmse", low=1.0)
+    lost_rmse_features: float = option(
+        0.5, "lost_rmse of feature-metric tracking (tracker.alignment: featuremetric), in "
+        "feature units (measured: 0.1 / 0.2 on tracked frames, 0.85 / 1.2 on a black frame "
+        "with descriptor fields / learned features)", low=0.0)
     flownorm_flowinit: bool = option(
         True, "method flownorm also puts FlowInit's pose second in the trial ladder (the "
         "two strategies combined: FlowNorm widens the basin, the flow's pose starts inside "

@@ -511,6 +511,14 @@ class System:
 
             budget = cfg.flow.budget_ms if self.realtime else 1e9
             self.worker = FlowWorker(flow_source, budget_ms=budget)
+        self.featuremetric = cfg.tracker.alignment == "featuremetric"
+        self._extractor: Any = None
+        self._features: dict[int, Any] = {}  # frame index → FeaturePyramid (newest few)
+        self._features_lock = threading.Lock()
+        if self.featuremetric:
+            from flownorm_vo.features import make_feature_extractor
+
+            self._extractor = make_feature_extractor(cfg.tracker.features)
         self._ref: TrackingReference | None = None
         self._ref_lock = threading.Lock()
         self._jobs: queue.Queue[_MappingJob | None] = queue.Queue()
@@ -676,12 +684,37 @@ class System:
         """Build the tracking reference of the newest keyframe and swap it in."""
         kf = self.mapper.window[-1]
         u, v, d = self.mapper.project_active_into(kf)
-        tracker = CoarseTracker(self.cfg.tracker)
-        tracker.set_reference(kf.pyramid, u, v, d)
+        if self.featuremetric:
+            from flownorm_vo.frontend.feature_tracker import FeatureTracker
+
+            tracker: CoarseTracker = FeatureTracker(self.cfg.tracker)
+            tracker.set_reference(self._feature_pyramid(kf.frame_index, kf.pyramid), u, v, d)
+        else:
+            tracker = CoarseTracker(self.cfg.tracker)
+            tracker.set_reference(kf.pyramid, u, v, d)
         ref = TrackingReference(kf, kf.T_world_cam.copy(), kf.affine.copy(), tracker,
                                 kf.frame_index)
         with self._ref_lock:
             self._ref = ref
+
+    def _feature_pyramid(self, index: int, pyr: Pyramid,
+                         timings: dict[str, float] | None = None) -> Any:
+        """The frame's feature pyramid (feature-metric alignment): computed once, the newest
+        two kept so the keyframe a tracked frame becomes finds its features."""
+        from flownorm_vo.features.pyramid import FeaturePyramid
+
+        with self._features_lock:
+            fp = self._features.get(index)
+        if fp is None:
+            t0 = time.perf_counter()
+            fp = FeaturePyramid(pyr, self._extractor)
+            if timings is not None:
+                timings["features"] = (time.perf_counter() - t0) * 1e3
+            with self._features_lock:
+                self._features[index] = fp
+                for old in sorted(self._features)[:-2]:
+                    del self._features[old]
+        return fp
 
     # ---------------------------------------------------------------- tracking
     def _track(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
@@ -727,16 +760,18 @@ class System:
             if fi.success:
                 tries.insert(1, fi.T_target_host)
 
+        target = self._feature_pyramid(index, pyr, timings) if self.featuremetric else pyr
         t0 = time.perf_counter()
-        res: TrackResult = tracker.track(pyr, [(T, aff0) for T in tries], flow=use_flow,
+        res: TrackResult = tracker.track(target, [(T, aff0) for T in tries], flow=use_flow,
                                          reference_rmse=self._last_rmse)
         timings["track"] = (time.perf_counter() - t0) * 1e3
         tc = self.cfg.tracking
+        lost_rmse = tc.lost_rmse_features if self.featuremetric else tc.lost_rmse
         lost = (not res.success) or (not math.isfinite(res.rmse[0])) or not all(
             math.isfinite(x) for x in (res.flow_t, res.flow_rt)
         )
         # a black, corrupted or unrelated frame "converges" to a huge residual: a loss too
-        if not lost and res.rmse[0] > max(tc.lost_rmse, tc.lost_rmse_factor * self._good_rmse):
+        if not lost and res.rmse[0] > max(lost_rmse, tc.lost_rmse_factor * self._good_rmse):
             lost = True
         if lost:
             return self._lose(index, timestamp, image, pyr, exposure, timings)

@@ -35,10 +35,13 @@ import numpy as np
 
 from flownorm_vo.config import dump_config, from_dict, load_config, option
 from flownorm_vo.errors import ConfigError
+from flownorm_vo.features import FEATURE_EXTRACTORS, make_feature_extractor
+from flownorm_vo.features.pyramid import FeaturePyramid
 from flownorm_vo.flow.base import FlowField
 from flownorm_vo.flow.dis import DisFlowSource
 from flownorm_vo.flow.oracle import OracleFlowSource
 from flownorm_vo.flownorm import flowinit_from_field
+from flownorm_vo.frontend.feature_tracker import FeatureTracker
 from flownorm_vo.frontend.pixel_selection import PixelSelector
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.frontend.tracker import CoarseTracker, TrackerConfig
@@ -52,6 +55,7 @@ __all__ = [
     "PairBenchmarkSpec",
     "PairContext",
     "available_methods",
+    "feature_context",
     "get_method",
     "main",
     "perturb_pose",
@@ -173,6 +177,9 @@ class PairBenchmarkSpec:
     dis: DisSpec = option(default_factory=DisSpec)
     tracker: dict = option(default_factory=dict,
                            help="TrackerConfig fields to override (e.g. flownorm_levels)")
+    features: str = option("descriptor_fields", "feature extractor of the feature-metric "
+                           "methods fm_* (make_feature_extractor)",
+                           choices=FEATURE_EXTRACTORS)
     plot: bool = option(True, "write convergence.png (needs matplotlib)")
 
 
@@ -273,6 +280,7 @@ class PairContext:
     shared: dict[str, Any] = field(default_factory=dict)
     redraws: int = 0
     _flows: dict[str, FlowField] = field(default_factory=dict)
+    _features: dict[str, Any] = field(default_factory=dict)
 
     @property
     def K(self) -> np.ndarray:
@@ -361,6 +369,7 @@ FlowFn = Callable[[PairContext], FlowField]
 _METHODS: dict[str, MethodFn] = {}
 _FLOW_SOURCES: dict[str, FlowFn] = {}
 _PATTERN = re.compile(r"^(flownorm|flowinit)_(\w+)$")
+_FM_PATTERN = re.compile(r"^fm_(flownorm|flowinit)_(\w+)$")
 
 
 def register_method(name: str, fn: MethodFn) -> None:
@@ -376,6 +385,10 @@ def register_flow_source(name: str, fn: FlowFn) -> None:
 def _resolve(name: str) -> MethodFn | None:
     if name in _METHODS:
         return _METHODS[name]
+    fm = _FM_PATTERN.match(name)
+    if fm and fm.group(2) in _FLOW_SOURCES:
+        maker = fm_flownorm_method if fm.group(1) == "flownorm" else fm_flowinit_method
+        return maker(fm.group(2))
     m = _PATTERN.match(name)
     if m and m.group(2) in _FLOW_SOURCES:
         maker = flownorm_method if m.group(1) == "flownorm" else flowinit_method
@@ -396,6 +409,7 @@ def available_methods() -> list[str]:
     names = set(_METHODS)
     for src in _FLOW_SOURCES:
         names.update({f"flownorm_{src}", f"flowinit_{src}"})
+        names.update({f"fm_flownorm_{src}", f"fm_flowinit_{src}"})
     return sorted(names)
 
 
@@ -465,7 +479,65 @@ def _network_flow(ctx: PairContext) -> FlowField:
     return src.predict(ctx.pair.image_a, ctx.pair.image_b)
 
 
+def feature_context(ctx: PairContext) -> tuple[FeatureTracker, FeaturePyramid]:
+    """The pair's feature-metric tracker (reference set) and target feature pyramid.
+
+    Built on first use and cached in the pair context, so every fm_* method of a pair shares one
+    feature extraction; the extractor (``spec.features``) is made once per benchmark (in
+    ``ctx.shared``). ``ctx._features["extract_s"]`` records the extraction time of both frames.
+    """
+    if "tracker" not in ctx._features:
+        name = ctx.spec.features
+        key = f"feature_extractor:{name}"
+        if key not in ctx.shared:
+            ctx.shared[key] = make_feature_extractor(name)
+        extractor = ctx.shared[key]
+        t0 = time.perf_counter()
+        host = FeaturePyramid(ctx.host, extractor)
+        target = FeaturePyramid(ctx.target, extractor)
+        ctx._features["extract_s"] = time.perf_counter() - t0
+        tracker = FeatureTracker(TrackerConfig(**ctx.spec.tracker))
+        tracker.set_reference(host, ctx.u, ctx.v, ctx.idepth)
+        ctx._features.update(tracker=tracker, target=target)
+    return ctx._features["tracker"], ctx._features["target"]
+
+
+def _fm_plain(ctx: PairContext, T_start: np.ndarray) -> MethodOutcome:
+    """Feature-metric alignment (BA-Net-style), Huber weights only (no flow)."""
+    tracker, target = feature_context(ctx)
+    res = tracker.track(target, [(T_start, ZERO_AFFINE)])
+    return MethodOutcome(res.T_target_host, res.success, res.trial_index)
+
+
+def fm_flownorm_method(source: str) -> MethodFn:
+    """Feature-metric alignment with FlowNorm on its coarsest levels, flow from ``source``."""
+
+    def run(ctx: PairContext, T_start: np.ndarray) -> MethodOutcome:
+        tracker, target = feature_context(ctx)
+        res = tracker.track(target, [(T_start, ZERO_AFFINE)], flow=ctx.flow(source))
+        return MethodOutcome(res.T_target_host, res.success, res.trial_index)
+
+    return run
+
+
+def fm_flowinit_method(source: str) -> MethodFn:
+    """Feature-metric FlowInit: as :func:`flowinit_method`, the feature tracker aligning."""
+
+    def run(ctx: PairContext, T_start: np.ndarray) -> MethodOutcome:
+        tracker, target = feature_context(ctx)
+        fi = flowinit_from_field(ctx.flow(source), ctx.points_host, ctx.idepth, ctx.K,
+                                 ctx.image_size, T_init=T_start)
+        queue = [(T_start, ZERO_AFFINE)]
+        if fi.success:
+            queue.append((fi.T_target_host, ZERO_AFFINE))
+        res = tracker.track(target, queue)
+        return MethodOutcome(res.T_target_host, res.success, res.trial_index)
+
+    return run
+
+
 register_method("dso", _plain)
+register_method("fm_dso", _fm_plain)
 register_flow_source("oracle", _oracle_flow)
 register_flow_source("dis", _dis_flow)
 register_flow_source("network", _network_flow)

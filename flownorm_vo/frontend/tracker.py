@@ -36,6 +36,10 @@ class FlowPositions(Protocol):
     def sigma_at_level(self, level: int, image_size: tuple[int, int]) -> float: ...
 
 
+ALIGNMENTS = ("photometric", "featuremetric")
+FEATURE_CHOICES = ("descriptor_fields", "learned", "intensity")
+
+
 @dataclass
 class TrackerConfig:
     """Numbers of the coarse tracker; defaults are DSO's (settings.cpp, CoarseTracker.cpp)."""
@@ -63,6 +67,19 @@ class TrackerConfig:
     max_affine_b: float = 200.0  # |β| above this fails the try
     flownorm_levels: int = 2  # FlowNorm on this many coarsest levels when a flow is given
     point_margin: int = 2  # reference points keep this distance from the level border
+    # Feature-metric alignment (frontend/feature_tracker.py, docs/featuremetric.md).
+    alignment: str = field(default="photometric", metadata={
+        "help": "residuals of the frame tracker: photometric (intensities, affine brightness) "
+                "or featuremetric (C-channel feature maps, pose only)",
+        "choices": ALIGNMENTS})
+    features: str = field(default="descriptor_fields", metadata={
+        "help": "feature extractor of the feature-metric tracker (make_feature_extractor)",
+        "choices": FEATURE_CHOICES})
+    feature_huber_threshold: float = field(default=0.5, metadata={
+        "help": "Huber threshold on the residual norm |r| (feature units)", "low": 0.0})
+    feature_cutoff_threshold: float = field(default=2.0, metadata={
+        "help": "residual norms above this saturate (feature units; doubled while too many "
+                "do, as cutoff_threshold)", "low": 0.0})
 
     def __post_init__(self) -> None:
         self.max_iterations = tuple(int(k) for k in self.max_iterations)
@@ -70,13 +87,19 @@ class TrackerConfig:
             val = getattr(self, f.name)
             if isinstance(val, bool) or f.name == "max_iterations":
                 continue
+            if isinstance(val, str) and f.metadata.get("choices"):
+                if val not in f.metadata["choices"]:
+                    raise ConfigError(f"tracker.{f.name} is {val!r}; allowed values: "
+                                      + ", ".join(repr(c) for c in f.metadata["choices"]))
+                continue
             if not (isinstance(val, int | float) and math.isfinite(val)):
                 raise ConfigError(f"tracker.{f.name} must be a finite number, got {val!r}")
         positive = (
             "huber_threshold", "cutoff_threshold", "lambda_init", "lambda_accept",
             "lambda_reject", "lambda_extrapolation_limit", "scale_translation", "scale_rotation",
             "scale_affine_a", "scale_affine_b", "max_affine_a", "max_affine_b", "abort_factor",
-            "retrack_threshold", "max_cutoff_repeat",
+            "retrack_threshold", "max_cutoff_repeat", "feature_huber_threshold",
+            "feature_cutoff_threshold",
         )
         for name in positive:
             if getattr(self, name) <= 0:
