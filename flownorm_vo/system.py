@@ -439,6 +439,11 @@ class Mapper:
 # --------------------------------------------------------------------------------------
 
 
+#: FlowInit fits its 6 pose parameters to every k-th level-0 tracking point (the dilated
+#: set has ~9500 points at 640×480; 1 in 4, spatially uniform, costs 1 ms instead of 4)
+FLOWINIT_STRIDE = 4
+
+
 @dataclass
 class TrackingReference:
     """What the tracking thread uses of the newest keyframe: a consistent snapshot.
@@ -572,15 +577,21 @@ class System:
         """Process one frame; ``flow`` overrides the configured source (oracle runs)."""
         self._raise_mapping_error()
         t0 = time.perf_counter()
-        pyr = Pyramid(np.ascontiguousarray(image, np.float32), self.K)
-        timings = {"pyramid": (time.perf_counter() - t0) * 1e3}
+        timings: dict[str, float] = {}
         if not self.initialized:
+            pyr = self._pyramid(image, timings)
             result = self._initialize(index, timestamp, image, pyr, exposure, flow, timings)
         else:
-            result = self._track(index, timestamp, image, pyr, exposure, flow, timings)
+            result = self._track(index, timestamp, image, exposure, flow, timings)
         result.timings_ms["frame"] = (time.perf_counter() - t0) * 1e3
         self.sink.on_frame(result)
         return result
+
+    def _pyramid(self, image: np.ndarray, timings: dict[str, float]) -> Pyramid:
+        t0 = time.perf_counter()
+        pyr = Pyramid(np.ascontiguousarray(image, np.float32), self.K)
+        timings["pyramid"] = (time.perf_counter() - t0) * 1e3
+        return pyr
 
     def _submit_flow(self, index: int, image: np.ndarray, reference: int | None,
                      prior: MotionPrior | None = None) -> Any:
@@ -717,7 +728,7 @@ class System:
         return fp
 
     # ---------------------------------------------------------------- tracking
-    def _track(self, index: int, timestamp: float, image: np.ndarray, pyr: Pyramid,
+    def _track(self, index: int, timestamp: float, image: np.ndarray,
                exposure: float | None, flow: FlowField | None,
                timings: dict[str, float]) -> FrameResult:
         ref = self.reference
@@ -740,6 +751,7 @@ class System:
             fut = self._submit_flow(index, image, ref.frame_index, prior)
         elif self.worker is not None:
             self._submit_flow(index, image, None)  # encoded once, in case it becomes a keyframe
+        pyr = self._pyramid(image, timings)  # while the flow worker runs
         alpha0, beta0 = relative_affine(ref.affine, self._last.affine)
         if exposure and self._last.exposure:
             alpha0 += math.log(exposure / self._last.exposure)
@@ -754,7 +766,7 @@ class System:
         if wants_pose and flow is not None:
             from flownorm_vo.flownorm import flowinit_from_field
 
-            pts = tracker.points[0]
+            pts = tracker.points[0][::FLOWINIT_STRIDE]
             fi = flowinit_from_field(flow, pts[:, :2], pts[:, 2], self.K,
                                      (self.width, self.height), T_init=tries[0])
             if fi.success:

@@ -7,6 +7,7 @@ working resolution; the returned field lives on that grid.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 
@@ -56,7 +57,10 @@ class DisFlowSource:
     sigma: σ in working-grid pixels; None takes the measured value for (preset,
         working_size) from :data:`MEASURED_SIGMA` (a ValueError if there is none).
     shift_search: also start DIS from the global image shift (see :meth:`predict`);
-        min_response: the phase-correlation peak it needs (0..1) to be tried.
+        min_response: the phase-correlation peak it needs (0..1) to be tried;
+        search_above: only search when the first flow's median warp error exceeds this
+        (grey levels; a converged flow leaves 1–3 on rendered images with noise σ = 2,
+        a failed one 5–30).
     """
 
     def __init__(
@@ -67,6 +71,7 @@ class DisFlowSource:
         name: str = "dis",
         shift_search: bool = False,
         min_response: float = 0.05,
+        search_above: float = 4.0,
     ) -> None:
         if preset not in DIS_PRESETS:
             raise ValueError(f"unknown DIS preset {preset!r}; choose from {sorted(DIS_PRESETS)}")
@@ -93,6 +98,7 @@ class DisFlowSource:
         self._lock = threading.Lock()  # one cv2 DIS object is not safe to share across threads
         self.shift_search = bool(shift_search)
         self.min_response = float(min_response)
+        self.search_above = float(search_above)
         self._hann: np.ndarray | None = None
 
     def _prepare(self, image: np.ndarray) -> np.ndarray:
@@ -115,7 +121,8 @@ class DisFlowSource:
         ``F(p) = r(p) + P(p + r(p))`` (the warped target at q is the target at q + P(q)).
         DIS then only searches the prediction's error, not the whole displacement.
 
-        With ``shift_search`` a second start is tried: the start (prior, or zero) moved by
+        With ``shift_search``, when the first flow's warp error exceeds ``search_above``,
+        a second start is tried: the start (prior, or zero) moved by
         the global image shift that phase correlation finds between the host and the
         target warped by it (large rotations move the whole image; DIS does not follow
         displacements beyond ~40 working-grid pixels). The flow with the lower median
@@ -131,7 +138,7 @@ class DisFlowSource:
         h, w = a.shape
         start = None if prior is None else prior.on_grid(w, h)
         flow = self._flow_from(a, b, start)
-        if self.shift_search:
+        if self.shift_search and warp_error(a, b, flow) > self.search_above:
             base = np.zeros((h, w, 2), np.float32) if start is None else start
             (dx, dy), response = cv2.phaseCorrelate(
                 a.astype(np.float32), _warp(b, base).astype(np.float32), self._window(w, h))
@@ -158,8 +165,12 @@ class DisFlowSource:
         return r + _warp(start, r)
 
 
+@functools.lru_cache(maxsize=4)
 def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinate maps (x, y) of an (h, w) grid, float32 (cached: read-only use)."""
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    xs.flags.writeable = False
+    ys.flags.writeable = False
     return xs, ys
 
 
@@ -171,11 +182,17 @@ def _warp(image: np.ndarray, flow: np.ndarray, border: int = cv2.BORDER_REPLICAT
                      borderMode=border, borderValue=value)
 
 
-def warp_error(host: np.ndarray, target: np.ndarray, flow: np.ndarray) -> float:
-    """Median |host(p) − target(p + F(p))| over the pixels F keeps inside the target;
-    inf when fewer than 20 % stay inside (a flow that leaves the image explains nothing)."""
-    warped = _warp(target.astype(np.float32), flow, cv2.BORDER_CONSTANT, -1.0)
+def warp_error(host: np.ndarray, target: np.ndarray, flow: np.ndarray, step: int = 2) -> float:
+    """Median |host(p) − target(p + F(p))| over the pixels F keeps inside the target, on
+    every ``step``-th row and column (a statistic of tens of thousands of pixels does not
+    need all of them); inf when fewer than 20 % stay inside (such a flow explains nothing)."""
+    sub = np.ascontiguousarray(flow[::step, ::step])
+    xs, ys = _grid(flow.shape[0], flow.shape[1])
+    warped = cv2.remap(target.astype(np.float32), xs[::step, ::step] + sub[..., 0],
+                       ys[::step, ::step] + sub[..., 1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
     inside = warped >= 0.0
     if inside.mean() < 0.2:
         return math.inf
-    return float(np.median(np.abs(warped[inside] - host.astype(np.float32)[inside])))
+    h = host[::step, ::step].astype(np.float32)
+    return float(np.median(np.abs(warped[inside] - h[inside])))
