@@ -50,7 +50,7 @@ tracker:
   flownorm_levels: 2
   point_margin: 2
   alignment: photometric
-  features: descriptor_fields
+  features: learned
   feature_huber_threshold: 0.5
   feature_cutoff_threshold: 2.0
 tracking:

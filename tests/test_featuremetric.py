@@ -480,7 +480,7 @@ def test_feature_tracker_queue_and_flownorm(scene) -> None:
 
 def test_config_fields_and_errors() -> None:
     assert TrackerConfig().alignment == "photometric"
-    assert TrackerConfig(alignment="featuremetric").features == "descriptor_fields"
+    assert TrackerConfig(alignment="featuremetric").features == "learned"
     with pytest.raises(ConfigError, match="alignment"):
         TrackerConfig(alignment="feature")
     with pytest.raises(ConfigError, match="feature_huber_threshold"):

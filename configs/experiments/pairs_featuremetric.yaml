@@ -2,13 +2,13 @@
 #   flownorm-vo experiment configs/experiments/pairs_featuremetric.yaml --out runs/pairs_fm
 # Same pairs, noise levels and start poses as configs/experiments/pairs.yaml; the photometric
 # rows (dso, flownorm_oracle) beside the feature-metric rows (fm_*). Features are extracted
-# once per pair. Switch the extractor with --set features=learned (needs the trained weights).
+# once per pair. Switch the extractor with --set features=descriptor_fields.
 experiment: pairs
 seed: 0
 methods: [dso, flownorm_oracle, fm_dso, fm_flownorm_oracle, fm_flownorm_dis]
 baseline: fm_dso             # the targets compare the feature-metric rows (the paper's BA-Net case)
 compare: fm_flownorm_oracle
-features: descriptor_fields  # or: learned
+features: learned            # or: descriptor_fields (no training)
 pairs:
   count: 200
   width: 640

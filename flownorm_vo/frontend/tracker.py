@@ -72,8 +72,9 @@ class TrackerConfig:
         "help": "residuals of the frame tracker: photometric (intensities, affine brightness) "
                 "or featuremetric (C-channel feature maps, pose only)",
         "choices": ALIGNMENTS})
-    features: str = field(default="descriptor_fields", metadata={
-        "help": "feature extractor of the feature-metric tracker (make_feature_extractor)",
+    features: str = field(default="learned", metadata={
+        "help": "feature extractor of the feature-metric tracker (make_feature_extractor): "
+                "learned (shipped weights, GN-Net loss) or descriptor_fields (no training)",
         "choices": FEATURE_CHOICES})
     feature_huber_threshold: float = field(default=0.5, metadata={
         "help": "Huber threshold on the residual norm |r| (feature units)", "low": 0.0})
