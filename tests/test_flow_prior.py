@@ -159,3 +159,22 @@ def test_warp_error_is_zero_for_the_true_flow_and_inf_when_it_leaves_the_image()
     gt = _plane_flow(T).astype(np.float32)
     assert warp_error(host, target, gt) < 1.0 < warp_error(host, target, np.zeros_like(gt))
     assert warp_error(host, target, gt + np.float32(1e4)) == np.inf
+
+
+def test_a_wrong_prior_falls_back_to_dis_from_zero() -> None:
+    """Small true motion, prediction 20° off: the seeded flows are poor (high warp error),
+    DIS from zero is right and is returned; without the fallback it is not."""
+    host = texture(W, H, seed=6)
+    T = pose((0.0, 0.0, 0.0), (0.0, 2.0, 0.0))
+    target = warp_plane(host, K, N_PLANE, D_PLANE, T)
+    gt = _plane_flow(T)
+    inner = (slice(30, H - 30), slice(60, W - 60))
+    u, v, d = _points(np.random.default_rng(7))
+    prior = MotionPrior(u, v, d, pose((0.3, 0.0, 0.0), (15.0, -12.0, 5.0)), K, (W, H))
+    on = DisFlowSource(preset="medium", working_size=None, sigma=2.0, shift_search=True)
+    off = DisFlowSource(preset="medium", working_size=None, sigma=2.0, shift_search=True,
+                        zero_fallback=False)
+    e_on = np.linalg.norm(on.predict(host, target, prior=prior).flow - gt, axis=2)[inner]
+    e_off = np.linalg.norm(off.predict(host, target, prior=prior).flow - gt, axis=2)[inner]
+    assert np.median(e_on) < 0.2
+    assert np.median(e_off) > 1.0

@@ -229,3 +229,16 @@ def test_literal_vs_ours_basin_larger() -> None:
     literal the same; ours 40, 38, 37, 36 of 40."""
     r = _basin(20, _levels((0, 0), (5, 0.05), (10, 0.1), (15, 0.15), (20, 0.2)), 2)
     _assert_literal_is_plain_ours_wider(r, margin=10)
+
+
+def test_dis_seeded_by_the_start_pose_widens_flownorms_basin() -> None:
+    """6 pairs × 2 starts at 10° + 10 % depth (seed 1). Measured: plain 4/12, FlowNorm with
+    DIS from zero 6/12, DIS seeded by the start pose (the VO's motion prior) 12/12."""
+    spec = pb.spec_from_dict({
+        "seed": 1, "methods": ["dso", "flownorm_dis", "flownorm_disprior"],
+        "pairs": {"count": 6}, "plot": False,
+        "noise": {"perturbations": 2, "levels": _levels((0, 0), (10, 0.1))},
+    })
+    r = pb.run_benchmark(spec)
+    plain, dis, prior = (int(x[1]) for x in r.successes)
+    assert prior >= dis + 3 and prior >= plain + 3, (plain, dis, prior)

@@ -536,7 +536,38 @@ def fm_flowinit_method(source: str) -> MethodFn:
     return run
 
 
+def _dis_prior_flow(ctx: PairContext, T_start: np.ndarray) -> FlowField:
+    """DIS seeded by the start pose (the VO's motion prior, flow/prior.py): the flow the
+    start pose implies over the host points' inverse depths, then DIS on the residual and
+    the phase-correlation shift search. Computed per trial: the start differs per trial."""
+    from flownorm_vo.flow.prior import MotionPrior
+
+    d = ctx.spec.dis
+    src = ctx.shared.get("dis_prior")
+    if src is None:
+        src = DisFlowSource(preset=d.preset, working_size=(d.working_width, d.working_height),
+                            sigma=d.sigma, shift_search=True)
+        ctx.shared["dis_prior"] = src
+    prior = MotionPrior(ctx.u, ctx.v, ctx.idepth, np.asarray(T_start, np.float64), ctx.K,
+                        ctx.image_size)
+    return src.predict(ctx.pair.image_a, ctx.pair.image_b, prior=prior)
+
+
+def _flownorm_dis_prior(ctx: PairContext, T_start: np.ndarray) -> MethodOutcome:
+    """FlowNorm with DIS seeded by the start pose, FlowInit's pose second (the VO's
+    flownorm defaults: flow.motion_prior, flow.shift_search, tracking.flownorm_flowinit)."""
+    flow = _dis_prior_flow(ctx, T_start)
+    fi = flowinit_from_field(flow, ctx.points_host, ctx.idepth, ctx.K, ctx.image_size,
+                             T_init=T_start)
+    queue = [(T_start, ZERO_AFFINE)]
+    if fi.success:
+        queue.append((fi.T_target_host, ZERO_AFFINE))
+    res = ctx.tracker.track(ctx.target, queue, flow=flow)
+    return MethodOutcome(res.T_target_host, res.success, res.trial_index)
+
+
 register_method("dso", _plain)
+register_method("flownorm_disprior", _flownorm_dis_prior)
 register_method("fm_dso", _fm_plain)
 register_flow_source("oracle", _oracle_flow)
 register_flow_source("dis", _dis_flow)

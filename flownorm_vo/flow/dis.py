@@ -58,9 +58,10 @@ class DisFlowSource:
         working_size) from :data:`MEASURED_SIGMA` (a ValueError if there is none).
     shift_search: also start DIS from the global image shift (see :meth:`predict`);
         min_response: the phase-correlation peak it needs (0..1) to be tried;
-        search_above: only search when the first flow's median warp error exceeds this
-        (grey levels; a converged flow leaves 1–3 on rendered images with noise σ = 2,
-        a failed one 5–30).
+        zero_fallback: with a prior, when both starts stay poor, also try DIS from zero;
+        search_above: only search when the first flow's warp error (:func:`warp_error`)
+        exceeds this (grey levels; on 56 demo-sequence pairs converged flows left 1.2–4.4,
+        failed ones 12.9–28, the ground truth ≤ 5.9).
     """
 
     def __init__(
@@ -71,7 +72,8 @@ class DisFlowSource:
         name: str = "dis",
         shift_search: bool = False,
         min_response: float = 0.05,
-        search_above: float = 4.0,
+        search_above: float = 6.0,
+        zero_fallback: bool = True,
     ) -> None:
         if preset not in DIS_PRESETS:
             raise ValueError(f"unknown DIS preset {preset!r}; choose from {sorted(DIS_PRESETS)}")
@@ -99,6 +101,7 @@ class DisFlowSource:
         self.shift_search = bool(shift_search)
         self.min_response = float(min_response)
         self.search_above = float(search_above)
+        self.zero_fallback = bool(zero_fallback)
         self._hann: np.ndarray | None = None
 
     def _prepare(self, image: np.ndarray) -> np.ndarray:
@@ -122,7 +125,8 @@ class DisFlowSource:
         DIS then only searches the prediction's error, not the whole displacement.
 
         With ``shift_search``, when the first flow's warp error exceeds ``search_above``,
-        a second start is tried: the start (prior, or zero) moved by
+        a second start is tried (and, when that is still poor and there is a prior, DIS
+        from zero — the prediction itself may be what is wrong): the start moved by
         the global image shift that phase correlation finds between the host and the
         target warped by it (large rotations move the whole image; DIS does not follow
         displacements beyond ~40 working-grid pixels). The flow with the lower median
@@ -138,15 +142,24 @@ class DisFlowSource:
         h, w = a.shape
         start = None if prior is None else prior.on_grid(w, h)
         flow = self._flow_from(a, b, start)
-        if self.shift_search and warp_error(a, b, flow) > self.search_above:
+        if not self.shift_search:
+            return FlowField(flow=np.asarray(flow, dtype=np.float32), sigma=self.sigma,
+                             source=f"{self.name}-{self.preset}")
+        err = warp_error(a, b, flow)
+        if err > self.search_above:
             base = np.zeros((h, w, 2), np.float32) if start is None else start
             (dx, dy), response = cv2.phaseCorrelate(
                 a.astype(np.float32), _warp(b, base).astype(np.float32), self._window(w, h))
             if response >= self.min_response and math.hypot(dx, dy) >= 1.0:
-                shifted = base + np.array([dx, dy], np.float32)
-                other = self._flow_from(a, b, shifted)
-                if warp_error(a, b, other) < warp_error(a, b, flow):
-                    flow = other
+                other = self._flow_from(a, b, base + np.array([dx, dy], np.float32))
+                other_err = warp_error(a, b, other)
+                if other_err < err:
+                    flow, err = other, other_err
+        if err > self.search_above and start is not None and self.zero_fallback:
+            # the prior itself may be what is wrong (a bad prediction, small true motion)
+            other = self._flow_from(a, b, None)
+            if warp_error(a, b, other) < err:
+                flow = other
         return FlowField(flow=np.asarray(flow, dtype=np.float32), sigma=self.sigma,
                          source=f"{self.name}-{self.preset}")
 
@@ -182,17 +195,27 @@ def _warp(image: np.ndarray, flow: np.ndarray, border: int = cv2.BORDER_REPLICAT
                      borderMode=border, borderValue=value)
 
 
-def warp_error(host: np.ndarray, target: np.ndarray, flow: np.ndarray, step: int = 2) -> float:
-    """Median |host(p) − target(p + F(p))| over the pixels F keeps inside the target, on
-    every ``step``-th row and column (a statistic of tens of thousands of pixels does not
-    need all of them); inf when fewer than 20 % stay inside (such a flow explains nothing)."""
+def warp_error(host: np.ndarray, target: np.ndarray, flow: np.ndarray, step: int = 2,
+               textured: float = 0.7) -> float:
+    """Median |host(p) − target(p + F(p))| over the textured host pixels that F keeps inside
+    the target, on every ``step``-th row and column.
+
+    Only pixels whose host gradient is above the ``textured`` quantile count: on flat
+    regions any flow has a small error, so the median over all pixels cannot tell a right
+    flow from a wrong one. inf when fewer than 20 % of those stay inside (such a flow
+    explains nothing).
+    """
     sub = np.ascontiguousarray(flow[::step, ::step])
     xs, ys = _grid(flow.shape[0], flow.shape[1])
     warped = cv2.remap(target.astype(np.float32), xs[::step, ::step] + sub[..., 0],
                        ys[::step, ::step] + sub[..., 1], cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-    inside = warped >= 0.0
-    if inside.mean() < 0.2:
+    h = host.astype(np.float32)
+    gx = cv2.Sobel(h, cv2.CV_32F, 1, 0, ksize=3)[::step, ::step]
+    gy = cv2.Sobel(h, cv2.CV_32F, 0, 1, ksize=3)[::step, ::step]
+    g2 = gx * gx + gy * gy
+    mask = g2 >= np.quantile(g2, textured)
+    inside = mask & (warped >= 0.0)
+    if inside.sum() < 0.2 * mask.sum():
         return math.inf
-    h = host[::step, ::step].astype(np.float32)
-    return float(np.median(np.abs(warped[inside] - h[inside])))
+    return float(np.median(np.abs(warped[inside] - h[::step, ::step][inside])))
