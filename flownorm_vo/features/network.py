@@ -15,7 +15,6 @@ network in torch without gradients; ``extract`` returns the channels-last float3
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from flownorm_vo.checkpoints import load_weights
 from flownorm_vo.errors import InputError
 from flownorm_vo.features.base import FeatureExtractor
 
@@ -139,24 +139,8 @@ def load_feature_net(path: str | Path) -> tuple[FeatureNet, dict[str, Any]]:
 
     A missing, corrupt or mismatching file raises InputError naming the file.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise _bad(p, "feature network weights not found")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-        model = FeatureNet(FeatureNetConfig.from_dict(ck["network"]))
-        model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
-    except Exception as exc:  # corrupt, truncated, wrong layout
-        raise _bad(p, f"cannot load feature network weights ({type(exc).__name__})") from exc
-    card: dict[str, Any] = dict(ck.get("card", {}))
-    card_path = p.with_name("card.json")
-    if card_path.is_file():
-        try:
-            card.update(json.loads(card_path.read_text()))
-        except json.JSONDecodeError as exc:
-            raise InputError(card_path, f"invalid JSON ({exc.msg})", line=exc.lineno) from exc
-    model.eval()
-    return model, card
+    return load_weights(Path(path), lambda d: FeatureNet(FeatureNetConfig.from_dict(d)),
+                        "feature network", _bad)
 
 
 class LearnedFeatures(FeatureExtractor):

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from flownorm_vo.checkpoints import lr_at, save_checkpoint
 from flownorm_vo.config import dump_config, load_config, option, to_dict
 from flownorm_vo.features.network import N_LEVELS, FeatureNet, FeatureNetConfig
 from flownorm_vo.flow.train import (
@@ -466,21 +467,6 @@ def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
 
 
-def _lr_at(cfg: FeatureTrainConfig, it: int) -> float:
-    lr = cfg.lr * (0.5 ** sum(it >= m for m in cfg.lr_milestones))
-    if cfg.warmup and it < cfg.warmup:
-        lr *= (it + 1) / cfg.warmup
-    return lr
-
-
-def save_checkpoint(path: Path, model: FeatureNet, opt: torch.optim.Optimizer | None,
-                    state: dict[str, Any]) -> None:
-    """Atomic torch.save of model/optimizer state plus the network layout and ``state``."""
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(),
-                "optimizer": None if opt is None else opt.state_dict(),
-                "network": model.config.to_dict(), **state}, tmp)
-    tmp.replace(path)
 
 
 VAL_OFFSETS = (1.0, 2.0, 4.0, 8.0, 16.0)
@@ -533,7 +519,7 @@ def train(cfg: FeatureTrainConfig) -> dict[str, Any]:
                                     elapsed > 60.0 * cfg.time_limit_minutes):
             break
         for g in opt.param_groups:
-            g["lr"] = _lr_at(cfg, it)
+            g["lr"] = lr_at(cfg.lr, cfg.lr_milestones, cfg.warmup, it)
         images = torch.as_tensor(batch["images"], dtype=torch.float32)
         loss, diags = batch_loss(model, images, torch.as_tensor(batch["flow"]),
                                  torch.as_tensor(batch["valid"]), cfg, gen)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import json
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from flownorm_vo.checkpoints import load_weights
 from flownorm_vo.errors import InputError
 from flownorm_vo.flow.base import FlowField, resize_flow
 from flownorm_vo.flow.network import FLOW_SCALE, FlowNet, NetworkConfig
@@ -117,24 +117,10 @@ def load_network(path: str | Path) -> tuple[FlowNet, dict[str, Any]]:
     InputError naming the file and how to get weights. The card's σ is required.
     """
     p = Path(path)
-    if not p.is_file():
-        raise _bad(p, "flow network weights not found")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=True)
-        model = FlowNet(NetworkConfig.from_dict(ck["network"]))
-        model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
-    except Exception as exc:  # corrupt, truncated, wrong layout
-        raise _bad(p, f"cannot load flow network weights ({type(exc).__name__})") from exc
-    card: dict[str, Any] = dict(ck.get("card", {}))
-    card_path = p.with_name("card.json")
-    if card_path.is_file():
-        try:
-            card.update(json.loads(card_path.read_text()))
-        except json.JSONDecodeError as exc:
-            raise InputError(card_path, f"invalid JSON ({exc.msg})", line=exc.lineno) from exc
+    model, card = load_weights(p, lambda d: FlowNet(NetworkConfig.from_dict(d)),
+                               "flow network", _bad)
     if "sigma" not in card:
         raise _bad(p, "weights carry no σ (card.json 'sigma' missing)")
-    model.eval()
     return model, card
 
 

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from flownorm_vo.checkpoints import lr_at, save_checkpoint
 from flownorm_vo.config import dump_config, load_config, option, to_dict
 from flownorm_vo.flow.network import FLOW_SCALE, FlowNet, NetworkConfig
 from flownorm_vo.flow.network_source import normalise_batch
@@ -262,21 +263,6 @@ def evaluate(model: FlowNet, samples: list[dict[str, np.ndarray]], batch_size: i
     return {"epe": err_sum / n, "sigma": math.sqrt(sq_sum / n)}
 
 
-def _lr_at(cfg: TrainConfig, it: int) -> float:
-    lr = cfg.lr * (0.5 ** sum(it >= m for m in cfg.lr_milestones))
-    if cfg.warmup and it < cfg.warmup:
-        lr *= (it + 1) / cfg.warmup
-    return lr
-
-
-def save_checkpoint(path: Path, model: FlowNet, opt: torch.optim.Optimizer | None,
-                    state: dict[str, Any]) -> None:
-    """Atomic torch.save of model/optimizer state plus the network layout and ``state``."""
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(),
-                "optimizer": None if opt is None else opt.state_dict(),
-                "network": model.config.to_dict(), **state}, tmp)
-    tmp.replace(path)
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
@@ -329,7 +315,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if it >= cfg.iterations:
             break
         for g in opt.param_groups:
-            g["lr"] = _lr_at(cfg, it)
+            g["lr"] = lr_at(cfg.lr, cfg.lr_milestones, cfg.warmup, it)
         x1, x2, flow, valid = _batch_tensors(batch)
         loss, epes = multiscale_loss(model(x1, x2), flow, valid, cfg.alphas, input_hw)
         opt.zero_grad(set_to_none=True)
