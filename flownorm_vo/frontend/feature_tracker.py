@@ -14,14 +14,12 @@ Convention:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
 
 from flownorm_vo.features.pyramid import FeaturePyramid
 from flownorm_vo.frontend.tracker import CoarseTracker, FlowPositions, TrackerConfig, TrackResult
-from flownorm_vo.frontend.tracker import _Try as Try
 from flownorm_vo.kernels import featuremetric as kfm
 from flownorm_vo.kernels import featuremetric_reference as kfm_ref
 from flownorm_vo.kernels import photometric as ph
@@ -67,59 +65,36 @@ class FeatureTracker(CoarseTracker):
         p[1] = c.feature_huber_threshold
         return p
 
-    def _track_one(  # type: ignore[override]
-        self,
-        target: FeaturePyramid,
-        T0: np.ndarray,
-        aff0: np.ndarray,
-        flow_uv: list[np.ndarray | None],
-        sigma: list[float],
-        achieved: np.ndarray,
-    ) -> Try:
-        """One try, coarse to fine from T0 (CoarseTracker._track_one's rules, no affine)."""
+    def _align_level(  # type: ignore[override]
+        self, target: FeaturePyramid, lvl: int, T: np.ndarray, aff: np.ndarray,
+        fuv: np.ndarray | None, sigma: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Feature-metric LM on one level (pose only: the affine is returned as given)."""
         c = self.config
-        n_levels = target.n_levels
         scales = np.array([c.scale_translation] * 3 + [c.scale_rotation] * 3)
-        empty_flow = np.zeros((0, 2))
-        T = np.ascontiguousarray(T0, dtype=np.float64)
-        aff = np.ascontiguousarray(aff0, dtype=np.float64)
-        rmse = np.full(n_levels, np.nan)
-        iterations = [0] * n_levels
-        repeats = [1.0] * n_levels
-        stats0 = None
-        have_repeated = False
-        lvl = n_levels - 1
-        while lvl >= 0:
-            pts = self.points[lvl]
-            fuv = flow_uv[lvl]
-            mode = ph.FLOW_NONE if fuv is None else self._flow_mode
-            T, stats, info = self._fm_lm(
-                pts, self.host_features[lvl], target.fimg[lvl], target.cam(lvl), T,
-                self._params(lvl, sigma[lvl], False), scales,
-                empty_flow if fuv is None else fuv, mode,
-            )
-            iterations[lvl] += int(info[0])
-            repeats[lvl] = float(info[2])
-            n = stats[kfm.S_COUNT]
-            rmse[lvl] = math.sqrt(stats[kfm.S_ENERGY] / n) if n > 0 else math.nan
-            if lvl == 0:
-                stats0 = stats.copy()
-            if not math.isfinite(rmse[lvl]) or rmse[lvl] > c.abort_factor * achieved[lvl]:
-                return Try(False, T, aff, rmse, iterations, repeats, None)
-            if info[2] > 1.0 and not have_repeated:
-                have_repeated = True  # DSO's "REPEAT LEVEL"
-                continue
-            lvl -= 1
-        assert stats0 is not None
-        # DSO's keyframe indicators are geometric: the photometric warp's flow statistics of
-        # the level-0 points at the final pose (its residuals are not used).
+        mode = ph.FLOW_NONE if fuv is None else self._flow_mode
+        T, stats, info = self._fm_lm(
+            self.points[lvl], self.host_features[lvl], target.fimg[lvl], target.cam(lvl), T,
+            self._params(lvl, sigma, False), scales,
+            np.zeros((0, 2)) if fuv is None else fuv, mode,
+        )
+        return T, aff, stats, info
+
+    def _affine_ok(self, aff: np.ndarray) -> bool:
+        return True  # the affine is not optimised
+
+    def _final_stats(self, target: FeaturePyramid, T: np.ndarray,  # type: ignore[override]
+                     stats0: np.ndarray) -> np.ndarray:
+        """DSO's keyframe indicators are geometric: the photometric warp's flow statistics
+        of the level-0 points at the final pose (its residuals are not used)."""
+        out = stats0.copy()
         buf = np.empty((len(self.points[0]), ph.NBUF))
         geo = self._ph_warp(self.points[0], target.image.img3[0], target.cam(0), T,
                             np.zeros(2), 1e30, 1e30, True, buf)
-        stats0[ph.S_FLOW_T] = geo[ph.S_FLOW_T]
-        stats0[ph.S_FLOW_R] = geo[ph.S_FLOW_R]
-        stats0[ph.S_FLOW_RT] = geo[ph.S_FLOW_RT]
-        return Try(True, T, aff, rmse, iterations, repeats, stats0)
+        out[ph.S_FLOW_T] = geo[ph.S_FLOW_T]
+        out[ph.S_FLOW_R] = geo[ph.S_FLOW_R]
+        out[ph.S_FLOW_RT] = geo[ph.S_FLOW_RT]
+        return out
 
     def track(  # type: ignore[override]
         self,

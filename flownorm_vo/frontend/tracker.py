@@ -229,6 +229,31 @@ class CoarseTracker:
             sigma[lvl] = float(flow.sigma_at_level(lvl, size))
         return flow_uv, sigma
 
+    def _align_level(self, target: Pyramid, lvl: int, T: np.ndarray, aff: np.ndarray,
+                     fuv: np.ndarray | None, sigma: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """LM on one level from (T, aff): ``(T, aff, stats, info)`` of ``lm_level``."""
+        c = self.config
+        scales = np.array([c.scale_translation] * 3 + [c.scale_rotation] * 3
+                          + [c.scale_affine_a, c.scale_affine_b])
+        opt_aff = np.array([c.optimize_affine_a, c.optimize_affine_b])
+        mode = ph.FLOW_NONE if fuv is None else self._flow_mode
+        return self._lm(
+            self.points[lvl], target.img3[lvl], target.cam(lvl), T, aff,
+            self._params(lvl, sigma, lvl == 0), scales, opt_aff,
+            np.zeros((0, 2)) if fuv is None else fuv, mode,
+        )
+
+    def _affine_ok(self, aff: np.ndarray) -> bool:
+        """DSO's check that the optimised brightness parameters did not explode."""
+        c = self.config
+        return not ((c.optimize_affine_a and abs(aff[0]) > c.max_affine_a)
+                    or (c.optimize_affine_b and abs(aff[1]) > c.max_affine_b))
+
+    def _final_stats(self, target: Pyramid, T: np.ndarray, stats0: np.ndarray) -> np.ndarray:
+        """Level-0 statistics of the finished try (the keyframe rule's flow indicators)."""
+        return stats0
+
     def _track_one(
         self,
         target: Pyramid,
@@ -241,10 +266,6 @@ class CoarseTracker:
         """One try (DSO ``trackNewestCoarse``): coarse to fine from (T0, aff0)."""
         c = self.config
         n_levels = target.n_levels
-        scales = np.array([c.scale_translation] * 3 + [c.scale_rotation] * 3
-                          + [c.scale_affine_a, c.scale_affine_b])
-        opt_aff = np.array([c.optimize_affine_a, c.optimize_affine_b])
-        empty_flow = np.zeros((0, 2))
         T = np.ascontiguousarray(T0, dtype=np.float64)
         aff = np.ascontiguousarray(aff0, dtype=np.float64)
         rmse = np.full(n_levels, np.nan)
@@ -254,23 +275,15 @@ class CoarseTracker:
         have_repeated = False
         lvl = n_levels - 1
         while lvl >= 0:
-            pts = self.points[lvl]
-            fuv = flow_uv[lvl]
-            mode = ph.FLOW_NONE if fuv is None else self._flow_mode
-            T, aff, stats, info = self._lm(
-                pts, target.img3[lvl], target.cam(lvl), T, aff,
-                self._params(lvl, sigma[lvl], lvl == 0), scales, opt_aff,
-                empty_flow if fuv is None else fuv, mode,
-            )
+            T, aff, stats, info = self._align_level(target, lvl, T, aff, flow_uv[lvl],
+                                                    sigma[lvl])
             iterations[lvl] += int(info[0])
             repeats[lvl] = float(info[2])
             n = stats[ph.S_COUNT]
             rmse[lvl] = math.sqrt(stats[ph.S_ENERGY] / n) if n > 0 else math.nan
             if lvl == 0:
                 stats0 = stats
-            if (c.optimize_affine_a and abs(aff[0]) > c.max_affine_a) or (
-                c.optimize_affine_b and abs(aff[1]) > c.max_affine_b
-            ):
+            if not self._affine_ok(aff):
                 return _Try(False, T, aff, rmse, iterations, repeats, None)
             if not math.isfinite(rmse[lvl]) or rmse[lvl] > c.abort_factor * achieved[lvl]:
                 return _Try(False, T, aff, rmse, iterations, repeats, None)
@@ -278,7 +291,8 @@ class CoarseTracker:
                 have_repeated = True  # DSO's "REPEAT LEVEL": run this level once more
                 continue
             lvl -= 1
-        return _Try(True, T, aff, rmse, iterations, repeats, stats0)
+        assert stats0 is not None
+        return _Try(True, T, aff, rmse, iterations, repeats, self._final_stats(target, T, stats0))
 
     def track(
         self,
