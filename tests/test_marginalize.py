@@ -79,11 +79,14 @@ def _minimise(H: np.ndarray, g: np.ndarray, free: np.ndarray) -> np.ndarray:
 
 
 def _reference_and_reduced(kfs: list, ba: WindowBA, victims: list[int], weight: float,
-                           other: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                           other: bool, marg_pts: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Minimisers (over the remaining frames + points) of (i) the dense full quadratic in
     all variables, where the marginalised residuals carry ``weight`` and every other
-    point's block in a victim its own idepth copy (or is dropped), and (ii) the remaining
-    residuals + the prior ``ba.prior``; and (iii) the remaining residuals alone."""
+    point's block in a victim its own idepth copy (or is dropped), then (with
+    ``marg_pts``) the remaining residuals of those marginalised points ``weight`` too, and
+    (ii) the remaining residuals + the prior ``ba.prior``; and (iii) the remaining
+    residuals alone."""
     prob = _full_problem(kfs, ba)
     _, _, J, Wt, r = ref.dense_system_reference(prob, HUBER)
     pairs = np.argwhere(linearize(prob, HUBER).state == PAIR_IN)  # same order as the rows
@@ -111,6 +114,13 @@ def _reference_and_reduced(kfs: list, ba: WindowBA, victims: list[int], weight: 
         else:
             Wx[oth] = 0.0
         done |= own | oth
+    if marg_pts is not None:
+        pts = np.isin(p_of, marg_pts) & ~done
+        assert pts.any()
+        Wx[pts] *= weight
+        done |= pts
+    else:
+        marg_pts = np.zeros(0, int)
     Ja = np.hstack([Jx, np.array(copies).T]) if copies else Jx
     D = Ja.shape[1]
     H = Ja.T @ (Wx[:, None] * Ja)
@@ -119,7 +129,7 @@ def _reference_and_reduced(kfs: list, ba: WindowBA, victims: list[int], weight: 
     H += Ha
     g += ga
     rest_f = [f for f in range(F) if f not in victims]
-    rest_p = np.flatnonzero(~np.isin(prob.host, victims))
+    rest_p = np.flatnonzero(~np.isin(prob.host, victims) & ~np.isin(np.arange(N), marg_pts))
     fix_f = rest_f[0]
     live = np.diag(H) > 0
     fix_p = nf + rest_p[live[nf + rest_p]][0]  # scale gauge: hold one idepth

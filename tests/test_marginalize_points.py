@@ -12,17 +12,15 @@ from test_backend import K
 from test_marginalize import (
     AFF_W,
     HUBER,
-    _affine_prior,
     _ba,
     _full_problem,
-    _minimise,
     _move,
     _null_residual,
+    _reference_and_reduced,
     _window,
 )
 
-from flownorm_vo.backend import reference as ref
-from flownorm_vo.backend.linearize import NF, PAIR_IN
+from flownorm_vo.backend.linearize import NF
 from flownorm_vo.backend.marginalize import PriorTerm, gauge_null_space, reduced_data_system
 from flownorm_vo.backend.optimizer import fej_poses, solve_step
 from flownorm_vo.backend.window import lin_poses, linearize
@@ -50,63 +48,7 @@ def _dense_minimisers(kfs: list, ba, victims: list[int], marg_pts: np.ndarray,
     with their own idepth copy, as ``ba_marg_other_residuals``), then the remaining
     residuals of the marginalised points ``marg_pts`` weighted — and (ii) the remaining
     residuals + ``ba.prior``, and (iii) the remaining residuals alone."""
-    prob = _full_problem(kfs, ba)
-    _, _, J, Wt, r = ref.dense_system_reference(prob, HUBER)
-    pairs = np.argwhere(linearize(prob, HUBER).state == PAIR_IN)  # row order of J
-    p_of = np.repeat(pairs[:, 0], 8)
-    t_of = np.repeat(pairs[:, 1], 8)
-    h_of = prob.host[p_of]
-    F, N = prob.n_frames, prob.n_points
-    nf = NF * F
-    Wx, Jx = Wt.copy(), J.copy()
-    copies, done = [], np.zeros(r.size, bool)
-    for v in victims:
-        own = (h_of == v) & ~done
-        oth = (t_of == v) & (h_of != v) & ~done
-        Wx[own | oth] *= weight
-        for p in np.unique(p_of[oth]):
-            rows = oth & (p_of == p)
-            c = np.zeros(r.size)
-            c[rows] = Jx[rows, nf + p]
-            Jx[rows, nf + p] = 0.0
-            copies.append(c)
-        done |= own | oth
-    pts = np.isin(p_of, marg_pts) & ~done
-    assert pts.any()
-    Wx[pts] *= weight
-    done |= pts
-    Ja = np.hstack([Jx, np.array(copies).T]) if copies else Jx
-    D = Ja.shape[1]
-    H = Ja.T @ (Wx[:, None] * Ja)
-    g = Ja.T @ (Wx * r)
-    Ha, ga = _affine_prior(prob, list(range(F)), D)
-    H, g = H + Ha, g + ga
-    rest_f = [f for f in range(F) if f not in victims]
-    rest_p = np.flatnonzero(~np.isin(prob.host, victims) & ~np.isin(np.arange(N), marg_pts))
-    live = np.diag(H) > 0
-    fix_p = nf + rest_p[live[nf + rest_p]][0]  # scale gauge: hold one idepth
-    fixed = np.zeros(D, bool)
-    fixed[NF * rest_f[0]:NF * rest_f[0] + 6] = True
-    fixed[fix_p] = True
-    x_full = _minimise(H, g, np.flatnonzero(live & ~fixed))
-    keep = np.array([NF * f + i for f in rest_f for i in range(NF)] + (nf + rest_p).tolist())
-    rem = ~done
-    Hr = J[rem].T @ (Wt[rem, None] * J[rem])
-    gr = J[rem].T @ (Wt[rem] * r[rem])
-    Ha, ga = _affine_prior(prob, rest_f, nf + N)
-    Hr, gr = Hr + Ha, gr + ga
-    Hn, gn = Hr.copy(), gr.copy()
-    ids = [kf.frame_index for kf in kfs]
-    rows = np.concatenate([np.arange(NF * ids.index(i), NF * ids.index(i) + NF)
-                           for i in ba.prior.frame_ids])
-    Hr[np.ix_(rows, rows)] += ba.prior.H
-    gr[rows] += ba.prior.b
-    live_r = np.diag(Hr) > 0
-    fixed_r = np.zeros(nf + N, bool)
-    fixed_r[:nf] = fixed[:nf]
-    fixed_r[fix_p] = True
-    free_r = np.flatnonzero(live_r & ~fixed_r & np.isin(np.arange(nf + N), keep))
-    return x_full[keep], _minimise(Hr, gr, free_r)[keep], _minimise(Hn, gn, free_r)[keep]
+    return _reference_and_reduced(kfs, ba, victims, weight, True, marg_pts)
 
 
 @pytest.mark.parametrize("with_frame", [False, True])

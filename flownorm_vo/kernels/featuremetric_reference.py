@@ -31,25 +31,8 @@ def sample_features(fimg: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndar
     """Twin of :func:`flownorm_vo.kernels.featuremetric.sample_features`: (N, C, 3)."""
     h, w, c, _ = fimg.shape
     flat = fimg.reshape(h, w, 3 * c)
-    out = sample_bilinear(flat, xs, ys)
+    out = kref.sample_bilinear(flat, xs, ys)
     return out.reshape(len(xs), c, 3)
-
-
-def sample_bilinear(img: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Bilinear samples (N, K) of a (H, W, K) array, NaN outside ``[0, W−1)×[0, H−1)``."""
-    h, w = img.shape[:2]
-    ok = (xs >= 0) & (ys >= 0) & (xs < w - 1) & (ys < h - 1)
-    x = np.where(ok, xs, 0.0)
-    y = np.where(ok, ys, 0.0)
-    ix = np.floor(x).astype(np.int64)
-    iy = np.floor(y).astype(np.int64)
-    fx = (x - ix)[:, None]
-    fy = (y - iy)[:, None]
-    im = img.astype(np.float64)
-    out = ((1 - fx) * (1 - fy) * im[iy, ix] + fx * (1 - fy) * im[iy, ix + 1]
-           + (1 - fx) * fy * im[iy + 1, ix] + fx * fy * im[iy + 1, ix + 1])
-    out[~ok] = np.nan
-    return out
 
 
 def project(points: np.ndarray, cam: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -38,9 +38,10 @@ def level_image(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return img3, grad_sq.astype(np.float32)
 
 
-def sample_bilinear3(img3: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Twin of :func:`flownorm_vo.kernels.image.sample_bilinear3`."""
-    h, w = img3.shape[:2]
+def sample_bilinear(img: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Bilinear samples (N, K) float64 of an (H, W, K) array; NaN outside
+    ``[0, W−1) × [0, H−1)`` (the kernels' inside test)."""
+    h, w = img.shape[:2]
     ok = (xs >= 0) & (ys >= 0) & (xs < w - 1) & (ys < h - 1)
     x = np.where(ok, xs, 0.0)
     y = np.where(ok, ys, 0.0)
@@ -48,7 +49,7 @@ def sample_bilinear3(img3: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.nda
     iy = np.floor(y).astype(np.int64)
     fx = (x - ix)[:, None]
     fy = (y - iy)[:, None]
-    im = img3.astype(np.float64)
+    im = img.astype(np.float64)
     out = (
         (1 - fx) * (1 - fy) * im[iy, ix]
         + fx * (1 - fy) * im[iy, ix + 1]
@@ -57,6 +58,11 @@ def sample_bilinear3(img3: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.nda
     )
     out[~ok] = np.nan
     return out
+
+
+def sample_bilinear3(img3: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Twin of :func:`flownorm_vo.kernels.image.sample_bilinear3`."""
+    return sample_bilinear(img3, xs, ys)
 
 
 # ------------------------------------------------------------------------------- flownorm
