@@ -30,7 +30,7 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -53,65 +53,14 @@ from flownorm_vo.frontend.tracker import CoarseTracker, TrackResult
 from flownorm_vo.geometry.lie import se3_exp, se3_log
 from flownorm_vo.geometry.transforms import quat_to_rot
 from flownorm_vo.output.base import FrameResult, KeyframeRecord, Sink
+from flownorm_vo.state import ActivePoints, FrameShell, Keyframe
 
 log = logging.getLogger(__name__)
 
 
 # --------------------------------------------------------------------------------------
-# state records
+# brightness and trial-pose helpers
 # --------------------------------------------------------------------------------------
-
-
-@dataclass
-class ActivePoints:
-    """Active points of one host keyframe (structure of arrays, level-0 host pixels)."""
-
-    u: np.ndarray
-    v: np.ndarray
-    idepth: np.ndarray
-
-    @classmethod
-    def empty(cls) -> ActivePoints:
-        z = np.zeros(0, np.float64)
-        return cls(z.copy(), z.copy(), z.copy())
-
-    def __len__(self) -> int:
-        return int(self.u.shape[0])
-
-    def append(self, u: np.ndarray, v: np.ndarray, idepth: np.ndarray) -> None:
-        self.u = np.concatenate([self.u, np.asarray(u, np.float64)])
-        self.v = np.concatenate([self.v, np.asarray(v, np.float64)])
-        self.idepth = np.concatenate([self.idepth, np.asarray(idepth, np.float64)])
-
-
-@dataclass
-class Keyframe:
-    """A keyframe of the window: its image pyramid, pose, brightness and points."""
-
-    frame_index: int
-    timestamp: float
-    pyramid: Pyramid
-    T_world_cam: np.ndarray
-    affine: np.ndarray  # absolute (A, B)
-    immature: ImmaturePoints
-    active: ActivePoints = field(default_factory=ActivePoints.empty)
-
-    def release(self) -> None:
-        """Drop the image data of a keyframe that left the window (memory stays flat)."""
-        self.pyramid = None  # type: ignore[assignment]
-        self.immature = self.immature.subset(np.zeros(len(self.immature), bool))
-        self.active = ActivePoints.empty()
-
-
-@dataclass
-class FrameShell:
-    """What is kept of every tracked frame (DSO's FrameShell): pose and brightness."""
-
-    frame_index: int
-    timestamp: float
-    T_world_cam: np.ndarray
-    affine: np.ndarray
-    exposure: float | None
 
 
 def relative_affine(host: np.ndarray, target: np.ndarray) -> tuple[float, float]:

@@ -46,7 +46,7 @@ def _render(T_world_cam: np.ndarray) -> np.ndarray:
 
 
 def make_window(F: int, n_points: int, seed: int = 0) -> list[SimpleNamespace]:
-    from flownorm_vo.system import ActivePoints
+    from flownorm_vo.state import ActivePoints
 
     rng = np.random.default_rng(seed)
     kfs = []

@@ -60,7 +60,7 @@ def true_idepth(T_world_cam: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.nda
 
 def make_window(rng: np.random.Generator, F: int = 3, n_per: int = 25) -> list:
     """Keyframes (SimpleNamespace like system.Keyframe) on the plane scene, ground truth."""
-    from flownorm_vo.system import ActivePoints
+    from flownorm_vo.state import ActivePoints
 
     kfs = []
     for f in range(F):

@@ -234,7 +234,8 @@ def test_ba_uses_first_estimates_of_prior_frames(monkeypatch: pytest.MonkeyPatch
 
 def test_mapper_prune_marginalises_inliers_and_drops_the_rest() -> None:
     from flownorm_vo.config import MappingConfig
-    from flownorm_vo.system import ActivePoints, Mapper
+    from flownorm_vo.state import ActivePoints
+    from flownorm_vo.system import Mapper
 
     kfs = _window(41, F=4)
     ba = _ba(kfs, 0.25)

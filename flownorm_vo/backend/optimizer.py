@@ -283,13 +283,6 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
     return res, lin
 
 
-def _subset(active: Any, idx: np.ndarray) -> Any:
-    """``ActivePoints`` of the points ``idx`` of ``active`` (copies)."""
-    from flownorm_vo.system import ActivePoints
-
-    return ActivePoints(active.u[idx].copy(), active.v[idx].copy(), active.idepth[idx].copy())
-
-
 class WindowBA:
     """The mapper's bundle adjustment: bookkeeping across keyframes + one call per keyframe.
 
@@ -395,7 +388,7 @@ class WindowBA:
                for i in ids}
         proxies = [SimpleNamespace(frame_index=kf.frame_index, T_world_cam=kf.T_world_cam,
                                    affine=kf.affine, pyramid=kf.pyramid,
-                                   active=_subset(kf.active, sel[kf.frame_index]))
+                                   active=kf.active.subset(sel[kf.frame_index]))
                    for kf in frames]
         th = np.array([self.energy_th[i] for i in ids])
         aff_prior = np.stack([self.aff_prior.get(kf.frame_index, np.asarray(kf.affine))

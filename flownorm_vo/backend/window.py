@@ -20,6 +20,7 @@ import numpy as np
 
 from flownorm_vo.backend.linearize import PAIR_IN, PAIR_NONE, PAIR_OUTLIER, linearize_window
 from flownorm_vo.frontend.pattern import GRADIENT_WEIGHT_C, PATTERN, host_pattern
+from flownorm_vo.state import ActivePoints
 
 #: DSO's initial frameEnergyTH: 8 pattern pixels × 8².
 INITIAL_ENERGY_TH = 8.0 * 8.0 * 8.0
@@ -291,8 +292,6 @@ def write_back(keyframes: list[Any], prob: WindowProblem, kept: list[np.ndarray]
 
     Returns the number of points removed (dropped by the BA or invalid at build time).
     """
-    from flownorm_vo.system import ActivePoints
-
     removed = 0
     start = 0
     for f, kf in enumerate(keyframes):
