@@ -30,6 +30,7 @@ __all__ = [
     "flowinit_from_field",
     "flowinit_pose",
     "flowinit_residuals_jacobians_ref",
+    "flowinit_trial",
 ]
 
 # Points whose projection depth Z (of the homogeneous point R·x + t·d) falls below this
@@ -347,3 +348,18 @@ def flowinit_from_field(
         pts, d = pts[keep], d[keep]
     uo, vo = field.positions_at_level(pts[:, 0], pts[:, 1], 0, image_size)
     return flowinit_pose(pts, d, np.stack([uo, vo], axis=1), K, T_init, **kwargs)
+
+
+#: FlowInit fits its 6 pose parameters to every k-th level-0 tracking point (the dilated
+#: set has ~9500 points at 640×480; 1 in 4, spatially uniform, costs 1 ms instead of 4)
+FLOWINIT_STRIDE = 4
+
+
+def flowinit_trial(flow: FlowField, points: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                   T_init: np.ndarray) -> np.ndarray | None:
+    """The FlowInit pose ``T_target_host`` the tracker adds to its trial ladder, from every
+    :data:`FLOWINIT_STRIDE`-th of a tracker's (N, ≥3) ``[u, v, idepth, ...]`` level-0
+    points; None when the fit fails."""
+    pts = points[::FLOWINIT_STRIDE]
+    fi = flowinit_from_field(flow, pts[:, :2], pts[:, 2], K, size, T_init=T_init)
+    return fi.T_target_host if fi.success else None

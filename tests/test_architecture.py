@@ -139,3 +139,10 @@ def test_checker_finds_cycles_through_function_imports(tmp_path: Path) -> None:
     assert graph["flownorm_vo.c"] == {"flownorm_vo.d"}
     assert graph["flownorm_vo.d"] == {"flownorm_vo.sub"}
     assert cycles(graph) == [["flownorm_vo.a", "flownorm_vo.sub.b"]]
+
+
+def test_frame_loop_module_stays_small() -> None:
+    """system.py is the frame loop and its threads; the window state, mapper, trial
+    ladder and helpers live in their packages (issue #17: at most 400 lines)."""
+    n = len((PACKAGE_DIR / "system.py").read_text().splitlines())
+    assert n <= 400, f"system.py has {n} lines"

@@ -233,15 +233,15 @@ def test_ba_uses_first_estimates_of_prior_frames(monkeypatch: pytest.MonkeyPatch
 
 
 def test_mapper_prune_marginalises_inliers_and_drops_the_rest() -> None:
+    from flownorm_vo.backend.mapper import Mapper
     from flownorm_vo.config import MappingConfig
     from flownorm_vo.state import ActivePoints
-    from flownorm_vo.system import Mapper
 
     kfs = _window(41, F=4)
     ba = _ba(kfs, 0.25)
     mapper = Mapper(MappingConfig(), K, 160, 120, 0)
     mapper.window = list(kfs)
-    mapper._ba = ba
+    mapper.ba = ba
     newest = SimpleNamespace(frame_index=99, T_world_cam=kfs[0].T_world_cam.copy(),
                              active=ActivePoints.empty())
     # look sideways: part of the points leave the newest view
@@ -259,10 +259,10 @@ def test_mapper_prune_marginalises_inliers_and_drops_the_rest() -> None:
     kfs2 = _window(41, F=4)
     mapper2 = Mapper(MappingConfig(bundle_adjustment=False), K, 160, 120, 0)
     mapper2.window = [*kfs2, newest]
-    mapper2._ba = _ba(kfs2, 0.25)
+    mapper2.ba = _ba(kfs2, 0.25)
     r2 = mapper2.prune_out_of_view(newest)
     assert r2 > 0 and sum(len(p) for p in mapper2.map_points) == r2
-    assert mapper2._ba.prior.n_frames == 0
+    assert mapper2.ba.prior.n_frames == 0
 
 
 def test_point_prior_at_a_moved_state_has_the_points_gradient_there() -> None:

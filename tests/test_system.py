@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from flownorm_vo.config import load_config
+from flownorm_vo.frontend.trials import trial_poses
 from flownorm_vo.run import run_sequence
-from flownorm_vo.system import trial_poses
 from flownorm_vo.trajectory import read_tum
 
 

@@ -13,6 +13,9 @@ Convention:
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 
 from flownorm_vo.features.base import FeatureExtractor, check_levels
@@ -78,3 +81,32 @@ class FeaturePyramid:
     def cam(self, level: int) -> np.ndarray:
         """(4,) float64 ``(fx, fy, cx, cy)`` of a level, the form the kernels take."""
         return self.image.cam(level)
+
+
+class FeaturePyramidCache:
+    """Feature pyramids by frame index, each computed once; the newest ``keep`` are kept so
+    the keyframe a tracked frame becomes finds its features (thread-safe: the tracking and
+    the mapping thread both ask)."""
+
+    def __init__(self, extractor: FeatureExtractor, keep: int = 2) -> None:
+        self.extractor = extractor
+        self.keep = int(keep)
+        self._pyramids: dict[int, FeaturePyramid] = {}
+        self._lock = threading.Lock()
+
+    def get(self, index: int, pyr: Pyramid,
+            timings: dict[str, float] | None = None) -> FeaturePyramid:
+        """The feature pyramid of frame ``index`` (image pyramid ``pyr``); a new one's
+        extraction time goes to ``timings["features"]`` (ms)."""
+        with self._lock:
+            fp = self._pyramids.get(index)
+        if fp is None:
+            t0 = time.perf_counter()
+            fp = FeaturePyramid(pyr, self.extractor)
+            if timings is not None:
+                timings["features"] = (time.perf_counter() - t0) * 1e3
+            with self._lock:
+                self._pyramids[index] = fp
+                for old in sorted(self._pyramids)[:-self.keep]:
+                    del self._pyramids[old]
+        return fp

@@ -221,6 +221,16 @@ class MotionPrior:
     size: tuple[int, int]
     cell_px: int = 16
 
+    @classmethod
+    def from_points(cls, points: np.ndarray, T_target_host: np.ndarray, K: np.ndarray,
+                    size: tuple[int, int], cell_px: int) -> MotionPrior | None:
+        """The prior of a tracker's (N, ≥3) ``[u, v, idepth, ...]`` points; None without
+        points."""
+        if len(points) == 0:
+            return None
+        return cls(points[:, 0].copy(), points[:, 1].copy(), points[:, 2].copy(),
+                   np.array(T_target_host, dtype=np.float64), K, size, cell_px)
+
     def on_grid(self, width: int, height: int) -> np.ndarray:
         """The prior flow (height, width, 2) float32 in pixels of a (width, height) grid."""
         w0, h0 = self.size

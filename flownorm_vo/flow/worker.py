@@ -157,3 +157,26 @@ class FlowWorker:
                 fut.set_result(flow)
             except BaseException as exc:  # surfaces in the caller's wait()
                 fut.set_exception(exc)
+
+
+class NoFlow:
+    """Stands in for a :class:`FlowWorker` in runs without a flow source: same calls,
+    nothing computed, no flow ever delivered."""
+
+    late = 0
+
+    def submit(self, frame_id: int, image: np.ndarray, reference_id: int | None,
+               prior: Any = None) -> None:
+        return None
+
+    def promote(self, frame_id: int) -> None:
+        return None
+
+    def evict(self, frame_id: int) -> None:
+        return None
+
+    def wait(self, fut: Any, budget_ms: float | None = None) -> None:
+        return None
+
+    def close(self) -> None:
+        return None

@@ -140,6 +140,15 @@ class TrackResult:
     flownorm_used: bool = False
     cutoff_repeats: list[float] = field(default_factory=list)
 
+    def lost(self, max_rmse: float) -> bool:
+        """Tracking lost: failed, not finite, or a level-0 RMSE above ``max_rmse`` (a
+        black, corrupted or unrelated frame "converges" to a huge residual)."""
+        if not self.success or not math.isfinite(self.rmse[0]):
+            return True
+        if not all(math.isfinite(x) for x in (self.flow_t, self.flow_rt)):
+            return True
+        return bool(self.rmse[0] > max_rmse)
+
 
 @dataclass
 class _Try:

@@ -280,3 +280,19 @@ class Sim3:
     def __repr__(self) -> str:
         q = self.quaternion_xyzw().tolist()
         return f"Sim3(s={self.scale}, t={self.translation.tolist()}, q_xyzw={q})"
+
+
+def reproject(
+    Kinv: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray, idepth: np.ndarray,
+    T_target_host: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Host pixels with inverse depth → target pixels and inverse depth (−1 behind)."""
+    rays = Kinv @ np.stack([u, v, np.ones_like(u)])
+    R, t = T_target_host[:3, :3], T_target_host[:3, 3:4]
+    p = R @ rays + t * idepth[None, :]  # homogeneous point scaled by idepth
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = p[2]
+        uu = K[0, 0] * p[0] / z + K[0, 2]
+        vv = K[1, 1] * p[1] / z + K[1, 2]
+        d = idepth / z
+    return uu, vv, np.where(z > 0, d, -1.0)
