@@ -12,12 +12,15 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from flownorm_vo.config import Config, dump_config
 from flownorm_vo.errors import ConfigError, FlownormError, InputError
+
+if TYPE_CHECKING:
+    from flownorm_vo.flow.oracle import SequenceOracleFlow
 
 log = logging.getLogger(__name__)
 
@@ -34,38 +37,9 @@ def make_flow_source(cfg: Config) -> Any:
         from flownorm_vo.flow import network_source
 
         # looked up now (not at import) so a `flow.weights` key or a patched default applies
-        weights = getattr(fc, "weights", None) or network_source.DEFAULT_WEIGHTS
+        weights = fc.weights or network_source.DEFAULT_WEIGHTS
         return network_source.NetworkFlowSource(weights=weights, sigma=fc.sigma)
     return None
-
-
-class SequenceOracleFlow:
-    """Ground-truth keyframe→frame flow of a rendered sequence (depth maps + GT poses)."""
-
-    def __init__(self, root: Path, K: np.ndarray, T_world_cam: np.ndarray, sigma: float) -> None:
-        self.root = root
-        self.K = K
-        self.T_world_cam = T_world_cam
-        self.sigma = sigma
-        self._depth_cache: dict[int, np.ndarray] = {}
-
-    def depth(self, index: int) -> np.ndarray:
-        if index not in self._depth_cache:
-            path = self.root / "depth" / f"{index:05d}.npy"
-            if not path.is_file():
-                raise InputError(path, "oracle flow needs the rendered depth maps "
-                                 "(render with depth output enabled)")
-            self._depth_cache = {index: np.load(path).astype(np.float32)}
-        return self._depth_cache[index]
-
-    def flow(self, host_index: int, target_index: int) -> Any:
-        from flownorm_vo.flow.base import FlowField
-        from flownorm_vo.flow.oracle import fill_invalid, flow_from_depth
-
-        T = np.linalg.inv(self.T_world_cam[target_index]) @ self.T_world_cam[host_index]
-        flow, valid = flow_from_depth(self.depth(host_index), self.K, T)
-        return FlowField(flow=fill_invalid(flow, valid), sigma=self.sigma, source="oracle",
-                         valid=valid)
 
 
 def run_sequence(
@@ -149,6 +123,7 @@ def run_sequence(
 
 
 def _make_oracle(root: Path, ds: Any, cfg: Config) -> SequenceOracleFlow:
+    from flownorm_vo.flow.oracle import SequenceOracleFlow
     from flownorm_vo.trajectory import read_tum
 
     gt_file = root / "groundtruth.txt"

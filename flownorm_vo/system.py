@@ -38,8 +38,8 @@ from flownorm_vo.features.pyramid import FeaturePyramidCache
 from flownorm_vo.flow.base import FlowField
 from flownorm_vo.flow.prior import MotionPrior
 from flownorm_vo.flow.worker import FlowWorker, NoFlow
-from flownorm_vo.flownorm import flowinit_trial
 from flownorm_vo.frontend.brightness import compose_affine, relative_affine
+from flownorm_vo.frontend.flowinit import flowinit_trial
 from flownorm_vo.frontend.initializer import Initializer
 from flownorm_vo.frontend.keyframes import needs_keyframe
 from flownorm_vo.frontend.pyramid import Pyramid

@@ -3,7 +3,7 @@
 A 640×480 textured plane (smoothed noise), ~2000 reference points (one per 12×12 block at the
 largest gradient, then projected and dilated per level as DSO's makeCoarseDepthL0), 4 levels,
 one trial pose (identity) against a target moved by a typical frame-to-frame motion. Prints
-the median ms per ``track()`` after JIT warm-up for both backends and their ratio.
+the median ms per ``track()`` after JIT warm-up for both implementations and their ratio.
 
     python scripts/bench_tracker.py [--repeats 30] [--numpy-repeats 5] [--flow]
 """
@@ -57,15 +57,15 @@ def main() -> None:
     flow = OracleFlow(K, PLANE_N, PLANE_D, T, sigma=1.0) if args.flow else None
 
     results = {}
-    for backend, reps in (("numba", args.repeats), ("numpy", args.numpy_repeats)):
-        tr = CoarseTracker(backend=backend)
+    for impl, reps in (("numba", args.repeats), ("numpy", args.numpy_repeats)):
+        tr = CoarseTracker(impl=impl)
         tr.set_reference(P, u, v, idepth)
         t0 = time.perf_counter()
         res = tr.track(Q, [(np.eye(4), (0.0, 0.0))], flow=flow)  # JIT warm-up (numba)
         warm = time.perf_counter() - t0
         times = time_track(tr, Q, reps, flow)
-        results[backend] = statistics.median(times)
-        print(f"{backend:5s}: median {results[backend]:8.2f} ms/track  (min {min(times):.2f}, "
+        results[impl] = statistics.median(times)
+        print(f"{impl:5s}: median {results[impl]:8.2f} ms/track  (min {min(times):.2f}, "
               f"max {max(times):.2f}, n={reps}; first call {warm:.2f} s)")
     print(f"input points {len(u)}, per-level points {[len(p) for p in tr.points]}, "
           f"iterations per level {res.iterations}, rmse {np.round(res.rmse, 3).tolist()}")

@@ -9,7 +9,6 @@ summary.json saying status "failed", where (``stopped_at_frame``) and why (``err
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -24,11 +23,10 @@ N_FRAMES = 16
 BAD_FRAME = 10  # the corrupt image of the mid-run case
 
 
-def run_cli(*args: str, code: str | None = None) -> subprocess.CompletedProcess[str]:
-    """``python -m flownorm_vo.cli ARGS`` (or ``python -c CODE ARGS``) with captured output."""
-    head = ["-c", code] if code is not None else ["-m", "flownorm_vo.cli"]
-    return subprocess.run([sys.executable, *head, *args], capture_output=True, text=True,
-                          timeout=120)
+def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """``python -m flownorm_vo.cli ARGS`` with captured output."""
+    return subprocess.run([sys.executable, "-m", "flownorm_vo.cli", *args], capture_output=True,
+                          text=True, timeout=120)
 
 
 def assert_one_line_error(res: subprocess.CompletedProcess[str], *needles: str) -> str:
@@ -202,27 +200,17 @@ def test_unknown_key_in_config_file(base_sequence: Path, tmp_path: Path) -> None
     assert_one_line_error(res, str(cfg), "iterations_max")
 
 
-_PATCHED_WEIGHTS = (
-    "import sys; from pathlib import Path; "
-    "import flownorm_vo.flow.network_source as ns; ns.DEFAULT_WEIGHTS = Path(sys.argv[1]); "
-    "from flownorm_vo.cli import main; sys.exit(main(sys.argv[2:]))"
-)
-
-
 @pytest.mark.parametrize("kind", ["missing", "corrupt"])
 def test_flow_weights_missing_or_corrupt(base_sequence: Path, tmp_path: Path,
                                          kind: str) -> None:
-    """``--flow network`` with absent or garbage weights (the default path redirected:
-    there is no ``flow.weights`` config key yet)."""
-    if importlib.util.find_spec("flownorm_vo.flow.network_source") is None:
-        pytest.skip("flownorm_vo.flow.network_source is not in the tree yet")
+    """``--flow network`` with absent or garbage weights (``flow.weights``)."""
     weights = tmp_path / "weights" / "flownet.pt"
     if kind == "corrupt":
         weights.parent.mkdir()
         weights.write_bytes(b"PK\x03\x04 this is not a torch checkpoint" * 10)
-    res = run_cli(str(weights), "run", str(base_sequence), "--out", str(tmp_path / "out"),
+    res = run_cli("run", str(base_sequence), "--out", str(tmp_path / "out"),
                   "--no-progress", "--method", "flownorm", "--flow", "network",
-                  code=_PATCHED_WEIGHTS)
+                  "--set", f"flow.weights={weights}")
     word = "not found" if kind == "missing" else "cannot load"
     assert_one_line_error(res, str(weights), word, "--flow dis")
 

@@ -13,7 +13,7 @@ import pytest
 from flownorm_vo.datasets import DatasetOptions, inspect_dataset, open_dataset
 from flownorm_vo.errors import ConfigError, InputError
 from flownorm_vo.geometry.camera import PinholeModel, write_camera_txt
-from flownorm_vo.photometric import (
+from flownorm_vo.photometric_calibration import (
     PhotometricCalibration,
     gamma_inv_response,
     radial_vignette,

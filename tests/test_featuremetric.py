@@ -114,8 +114,8 @@ def test_descriptor_fields_and_feature_pyramid_geometry() -> None:
     for fa, fb in zip(a, b):
         assert math.isclose(float(np.sqrt(np.mean(fa.astype(float) ** 2))), 1.0, rel_tol=1e-4)
         np.testing.assert_allclose(fa, fb, atol=2e-4)
-    # the numpy backend builds the same gradients
-    N = FeaturePyramid(Pyramid(img, P.K[0], backend="numpy"), ex, backend="numpy")
+    # the numpy impl builds the same gradients
+    N = FeaturePyramid(Pyramid(img, P.K[0], impl="numpy"), ex, impl="numpy")
     np.testing.assert_allclose(N.fimg[1], F.fimg[1], atol=1e-6)
 
 
@@ -397,9 +397,9 @@ def _target(scene, T: np.ndarray, extractor: FeatureExtractor) -> FeaturePyramid
 
 
 def _tracker(scene, extractor: FeatureExtractor, config: TrackerConfig | None = None,
-             backend: str = "numba") -> FeatureTracker:
+             impl: str = "numba") -> FeatureTracker:
     _, _, P, u, v, idepth = scene
-    tr = FeatureTracker(config, backend=backend)
+    tr = FeatureTracker(config, impl=impl)
     tr.set_reference(FeaturePyramid(P, extractor), u, v, idepth)
     return tr
 
@@ -426,7 +426,7 @@ def test_feature_tracker_recovers_motion_and_matches_numpy_backend(scene) -> Non
     np.testing.assert_array_equal(res.affine, [0.1, 2.0])  # affine left at its input
     assert res.inlier_fraction > 0.9 and res.flow_rt > 0 and res.flow_t > 0
     assert np.all(res.rmse < 0.5)
-    b = _tracker(scene, ex, backend="numpy").track(Q, [(np.eye(4), (0.1, 2.0))])
+    b = _tracker(scene, ex, impl="numpy").track(Q, [(np.eye(4), (0.1, 2.0))])
     assert b.iterations == res.iterations
     np.testing.assert_allclose(b.T_target_host, res.T_target_host, atol=1e-8)
     np.testing.assert_allclose(b.rmse, res.rmse, rtol=1e-6)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from flownorm_vo.flow import FlowField, flow_from_depth, resize_flow
-from flownorm_vo.flownorm import (
+from flownorm_vo.frontend.flowinit import (
     flowinit_accumulate,
     flowinit_accumulate_ref,
     flowinit_from_field,

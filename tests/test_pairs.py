@@ -21,12 +21,12 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "experiments"
 def _literal_oracle(ctx: pb.PairContext, T_start: np.ndarray) -> pb.MethodOutcome:
     """TEST ONLY: FlowNorm with the paper's cases exactly as printed (flownorm_factor_literal)."""
     tracker = ctx.tracker
-    old = tracker._flow_mode
-    tracker._flow_mode = ph.FLOW_LITERAL
+    old = tracker.flow_mode
+    tracker.flow_mode = ph.FLOW_LITERAL
     try:
         res = tracker.track(ctx.target, [(T_start, (0.0, 0.0))], flow=ctx.flow("oracle"))
     finally:
-        tracker._flow_mode = old
+        tracker.flow_mode = old
     return pb.MethodOutcome(res.T_target_host, res.success, res.trial_index)
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from flownorm_vo.errors import InputError
-from flownorm_vo.photometric import (
+from flownorm_vo.photometric_calibration import (
     PhotometricCalibration,
     gamma_inv_response,
     radial_vignette,

@@ -58,7 +58,7 @@ def test_downsample_and_gradients_match_twins() -> None:
     assert i3a[10, 20, 2] == pytest.approx(0.5 * (img[11, 20] - img[9, 20]), rel=1e-6)
     assert np.all(i3a[0, :, 1:] == 0) and np.all(i3a[:, -1, 1:] == 0)
     pyr_a = Pyramid(img[:60], K)
-    pyr_b = Pyramid(img[:60], K, backend="numpy")
+    pyr_b = Pyramid(img[:60], K, impl="numpy")
     for x, y in zip(pyr_a.img3, pyr_b.img3):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-3)
 

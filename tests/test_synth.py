@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from flownorm_vo.errors import ConfigError
+from flownorm_vo.geometry.camera import read_camera_txt
 from flownorm_vo.synth import (
     Scene,
     available_presets,
@@ -240,9 +241,8 @@ def test_render_sequence_writes_tum_monovo_layout(tiny_seq):
 
 
 def test_camera_txt_parses_with_project_reader(tiny_seq):
-    camera = pytest.importorskip("flownorm_vo.geometry.camera")
     _, info, out = tiny_seq
-    calib = camera.read_camera_txt(out / "camera.txt")
+    calib = read_camera_txt(out / "camera.txt")
     np.testing.assert_allclose(calib.model.K, info.K, atol=1e-6)
 
 

@@ -34,9 +34,9 @@ def scene():
     return host, P, u, v, idepth
 
 
-def make_tracker(scene, config=None, backend="numba") -> CoarseTracker:
+def make_tracker(scene, config=None, impl="numba") -> CoarseTracker:
     _, P, u, v, idepth = scene
-    tr = CoarseTracker(config, backend=backend)
+    tr = CoarseTracker(config, impl=impl)
     tr.set_reference(P, u, v, idepth)
     return tr
 
@@ -157,7 +157,7 @@ def test_numpy_backend_gives_the_same_track(scene) -> None:
     T = pose((0.03, 0.01, 0.0), (0.5, -1.0, 0.0))
     Q = target(scene, T)
     a = make_tracker(scene).track(Q, [(np.eye(4), ZERO_AFF)])
-    b = make_tracker(scene, backend="numpy").track(Q, [(np.eye(4), ZERO_AFF)])
+    b = make_tracker(scene, impl="numpy").track(Q, [(np.eye(4), ZERO_AFF)])
     assert a.iterations == b.iterations
     np.testing.assert_allclose(a.T_target_host, b.T_target_host, atol=1e-8)
     np.testing.assert_allclose(a.rmse, b.rmse, rtol=1e-6)
@@ -180,7 +180,7 @@ def test_flownorm_converges_where_plain_fails(scene) -> None:
     et, er = pose_error(with_flow.T_target_host, T)
     assert et < 0.002 and er < 0.1
     # the paper's literal printed cases do not widen the basin (test-only switch)
-    tr._flow_mode = ph.FLOW_LITERAL
+    tr.flow_mode = ph.FLOW_LITERAL
     literal = tr.track(Q, [(np.eye(4), ZERO_AFF)], flow=flow)
     et_lit, _ = pose_error(literal.T_target_host, T)
     assert not literal.success or et_lit > 0.05

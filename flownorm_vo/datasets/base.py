@@ -24,7 +24,7 @@ import numpy as np
 
 from flownorm_vo.errors import ConfigError, InputError
 from flownorm_vo.geometry.camera import CameraCalibration, Undistorter
-from flownorm_vo.photometric import PhotometricCalibration
+from flownorm_vo.photometric_calibration import PhotometricCalibration
 from flownorm_vo.trajectory import Trajectory, associate
 
 logger = logging.getLogger(__name__)

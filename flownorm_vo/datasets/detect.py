@@ -13,7 +13,7 @@ from flownorm_vo.datasets.icl_nuim import find_gt_file, read_icl_nuim
 from flownorm_vo.datasets.tum_mono import read_tum_mono
 from flownorm_vo.errors import FlownormError, InputError
 from flownorm_vo.geometry.camera import Undistorter
-from flownorm_vo.photometric import PhotometricCalibration
+from flownorm_vo.photometric_calibration import PhotometricCalibration
 
 LAYOUTS = ("tum-mono", "icl-nuim", "folder")
 MAX_IMAGE_PROBLEMS = 20  # listed one by one; the rest are counted

@@ -40,8 +40,8 @@ from flownorm_vo.features.pyramid import FeaturePyramid
 from flownorm_vo.flow.base import FlowField
 from flownorm_vo.flow.dis import DisFlowSource
 from flownorm_vo.flow.oracle import OracleFlowSource
-from flownorm_vo.flownorm import flowinit_from_field
 from flownorm_vo.frontend.feature_tracker import FeatureTracker
+from flownorm_vo.frontend.flowinit import flowinit_from_field
 from flownorm_vo.frontend.pixel_selection import PixelSelector
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.frontend.tracker import CoarseTracker, TrackerConfig

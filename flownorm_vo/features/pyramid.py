@@ -36,16 +36,16 @@ class FeaturePyramid:
     """
 
     def __init__(self, image: Pyramid, extractor: FeatureExtractor,
-                 backend: str = "numba") -> None:
-        """Extract features for every level of ``image`` (``backend="numpy"``: the twins)."""
-        if backend not in ("numba", "numpy"):
-            raise ValueError(f"backend must be 'numba' or 'numpy', got {backend!r}")
+                 impl: str = "numba") -> None:
+        """Extract features for every level of ``image`` (``impl="numpy"``: the twins)."""
+        if impl not in ("numba", "numpy"):
+            raise ValueError(f"impl must be 'numba' or 'numpy', got {impl!r}")
         feats = extractor.extract(image.images[0], image.n_levels)
         if len(feats) != image.n_levels:
             raise ValueError(f"extractor {extractor.name!r} returned {len(feats)} levels, "
                              f"expected {image.n_levels}")
         check_levels(feats, (image.height, image.width), extractor.channels)
-        make = kfm.feature_level if backend == "numba" else kfm_ref.feature_level
+        make = kfm.feature_level if impl == "numba" else kfm_ref.feature_level
         self.image = image
         self.features: list[np.ndarray] = feats
         self.fimg: list[np.ndarray] = [np.ascontiguousarray(make(f)) for f in feats]
@@ -55,9 +55,9 @@ class FeaturePyramid:
 
     @classmethod
     def from_image(cls, image: np.ndarray, K: np.ndarray, extractor: FeatureExtractor,
-                   n_levels: int | None = None, backend: str = "numba") -> FeaturePyramid:
+                   n_levels: int | None = None, impl: str = "numba") -> FeaturePyramid:
         """Build the image pyramid of a (H, W) float32 image with (3,3) K, then its features."""
-        return cls(Pyramid(image, K, n_levels, backend=backend), extractor, backend=backend)
+        return cls(Pyramid(image, K, n_levels, impl=impl), extractor, impl=impl)
 
     @property
     def n_levels(self) -> int:

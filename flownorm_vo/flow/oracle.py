@@ -7,9 +7,12 @@ bias and per-pixel noise, so experiments can dial the flow quality (flownorm.md 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from scipy import ndimage
 
+from flownorm_vo.errors import InputError
 from flownorm_vo.flow.base import FlowField, sample_flow_bilinear
 
 __all__ = [
@@ -190,3 +193,31 @@ class OracleFlowSource:
         if self.noise_px > 0.0:
             flow += self._rng.normal(0.0, self.noise_px, size=flow.shape).astype(np.float32)
         return FlowField(flow=flow, sigma=self.sigma, source=self.name, valid=self._valid.copy())
+
+
+class SequenceOracleFlow:
+    """Ground-truth keyframe→frame flow of a rendered sequence (depth maps + GT poses)."""
+
+    def __init__(self, root: Path, K: np.ndarray, T_world_cam: np.ndarray, sigma: float) -> None:
+        self.root = root
+        self.K = K
+        self.T_world_cam = T_world_cam
+        self.sigma = sigma
+        self._depth_cache: dict[int, np.ndarray] = {}
+
+    def depth(self, index: int) -> np.ndarray:
+        """The rendered depth map of frame ``index`` (the newest one is cached)."""
+        if index not in self._depth_cache:
+            path = self.root / "depth" / f"{index:05d}.npy"
+            if not path.is_file():
+                raise InputError(path, "oracle flow needs the rendered depth maps "
+                                 "(render with depth output enabled)")
+            self._depth_cache = {index: np.load(path).astype(np.float32)}
+        return self._depth_cache[index]
+
+    def flow(self, host_index: int, target_index: int) -> FlowField:
+        """The ground-truth flow from frame ``host_index`` to ``target_index``."""
+        T = np.linalg.inv(self.T_world_cam[target_index]) @ self.T_world_cam[host_index]
+        flow, valid = flow_from_depth(self.depth(host_index), self.K, T)
+        return FlowField(flow=fill_invalid(flow, valid), sigma=self.sigma, source="oracle",
+                         valid=valid)

@@ -29,11 +29,11 @@ from flownorm_vo.kernels import reference as kref
 class FeatureTracker(CoarseTracker):
     """Frame-to-keyframe direct alignment on a :class:`FeaturePyramid` (pose only)."""
 
-    def __init__(self, config: TrackerConfig | None = None, backend: str = "numba") -> None:
-        """``backend="numpy"`` runs the reference twins (benchmarks/tests only)."""
-        super().__init__(config, backend)
-        self._fm_lm = kfm.lm_level if backend == "numba" else kfm_ref.lm_level
-        self._ph_warp = ph.warp_residuals if backend == "numba" else kref.warp_residuals
+    def __init__(self, config: TrackerConfig | None = None, impl: str = "numba") -> None:
+        """``impl="numpy"`` runs the reference twins (benchmarks/tests only)."""
+        super().__init__(config, impl)
+        self._fm_lm = kfm.lm_level if impl == "numba" else kfm_ref.lm_level
+        self._ph_warp = ph.warp_residuals if impl == "numba" else kref.warp_residuals
         self.host_features: list[np.ndarray] = []
 
     def set_reference(  # type: ignore[override]
@@ -72,7 +72,7 @@ class FeatureTracker(CoarseTracker):
         """Feature-metric LM on one level (pose only: the affine is returned as given)."""
         c = self.config
         scales = np.array([c.scale_translation] * 3 + [c.scale_rotation] * 3)
-        mode = ph.FLOW_NONE if fuv is None else self._flow_mode
+        mode = ph.FLOW_NONE if fuv is None else self.flow_mode
         T, stats, info = self._fm_lm(
             self.points[lvl], self.host_features[lvl], target.fimg[lvl], target.cam(lvl), T,
             self._params(lvl, sigma, False), scales,

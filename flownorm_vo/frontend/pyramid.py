@@ -52,11 +52,11 @@ class Pyramid:
         image: np.ndarray,
         K: np.ndarray,
         n_levels: int | None = None,
-        backend: str = "numba",
+        impl: str = "numba",
     ) -> None:
         """Build from a (H, W) float32 irradiance image and its (3,3) pinhole K.
 
-        ``n_levels=None`` uses :func:`pyramid_level_count`; ``backend="numpy"`` runs the
+        ``n_levels=None`` uses :func:`pyramid_level_count`; ``impl="numpy"`` runs the
         reference twins (for tests and benchmarks).
         """
         img = np.asarray(image)
@@ -65,16 +65,16 @@ class Pyramid:
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"K must be (3, 3), got {K.shape}")
-        if backend not in ("numba", "numpy"):
-            raise ValueError(f"backend must be 'numba' or 'numpy', got {backend!r}")
+        if impl not in ("numba", "numpy"):
+            raise ValueError(f"impl must be 'numba' or 'numpy', got {impl!r}")
         h, w = img.shape
         max_levels = pyramid_level_count(w, h)
         if n_levels is None:
             n_levels = max_levels
         if not 1 <= n_levels <= max_levels:
             raise ValueError(f"n_levels must be in 1..{max_levels} for {w}×{h}, got {n_levels}")
-        down = kimage.downsample_mean2x2 if backend == "numba" else kref.downsample_mean2x2
-        make = kimage.level_image if backend == "numba" else kref.level_image
+        down = kimage.downsample_mean2x2 if impl == "numba" else kref.downsample_mean2x2
+        make = kimage.level_image if impl == "numba" else kref.level_image
         self.width = w
         self.height = h
         self.n_levels = n_levels

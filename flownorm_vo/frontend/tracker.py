@@ -164,17 +164,17 @@ class _Try:
 class CoarseTracker:
     """Frame-to-keyframe direct alignment on the pyramid (DSO ``CoarseTracker``)."""
 
-    def __init__(self, config: TrackerConfig | None = None, backend: str = "numba") -> None:
-        """``backend="numpy"`` runs the reference twins (benchmarks/tests only)."""
-        if backend not in ("numba", "numpy"):
-            raise ValueError(f"backend must be 'numba' or 'numpy', got {backend!r}")
+    def __init__(self, config: TrackerConfig | None = None, impl: str = "numba") -> None:
+        """``impl="numpy"`` runs the reference twins (benchmarks/tests only)."""
+        if impl not in ("numba", "numpy"):
+            raise ValueError(f"impl must be 'numba' or 'numpy', got {impl!r}")
         self.config = config or TrackerConfig()
-        self.backend = backend
-        self._lm = ph.lm_level if backend == "numba" else kref.lm_level
+        self.impl = impl
+        self._lm = ph.lm_level if impl == "numba" else kref.lm_level
         self.host: Pyramid | None = None
         self.points: list[np.ndarray] = []
-        # FLOW_LITERAL is settable by tests/benchmarks only (the paper's printed cases).
-        self._flow_mode = ph.FLOW_NORM
+        # FLOW_NORM; FLOW_LITERAL (the paper's printed cases) for tests and benchmarks only
+        self.flow_mode = ph.FLOW_NORM
 
     # ------------------------------------------------------------------ reference
     def set_reference(
@@ -199,7 +199,7 @@ class CoarseTracker:
                   else np.ascontiguousarray(weight, dtype=np.float64).ravel())
         if not (u.shape == v.shape == idepth.shape == weight.shape):
             raise ValueError("u, v, idepth and weight must have the same length")
-        mod = kdepth if self.backend == "numba" else kref
+        mod = kdepth if self.impl == "numba" else kref
         sum_id, sum_w = mod.splat_idepth(u, v, idepth, weight, host.width, host.height)
         self.points = []
         for lvl in range(host.n_levels):
@@ -246,7 +246,7 @@ class CoarseTracker:
         scales = np.array([c.scale_translation] * 3 + [c.scale_rotation] * 3
                           + [c.scale_affine_a, c.scale_affine_b])
         opt_aff = np.array([c.optimize_affine_a, c.optimize_affine_b])
-        mode = ph.FLOW_NONE if fuv is None else self._flow_mode
+        mode = ph.FLOW_NONE if fuv is None else self.flow_mode
         return self._lm(
             self.points[lvl], target.img3[lvl], target.cam(lvl), T, aff,
             self._params(lvl, sigma, lvl == 0), scales, opt_aff,

@@ -2,7 +2,7 @@
 
 The twins compute the normal equations densely, one row per (point, channel) residual, instead
 of the kernels' per-point structure tensor, so comparing them also checks that reduction. The
-feature tracker runs on them with ``backend="numpy"``.
+feature tracker runs on them with ``impl="numpy"``.
 """
 
 from __future__ import annotations

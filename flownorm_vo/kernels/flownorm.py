@@ -1,4 +1,4 @@
-"""The FlowNorm factor s_i (docs: /work/shared/docs/flownorm.md §2) as numba kernels.
+"""The FlowNorm factor s_i (docs/tracker.md, *FlowNorm*) as numba kernels.
 
 Convention:
     All positions and σ are in the pixel units of the pyramid level being optimised.
@@ -42,7 +42,7 @@ def _cone(
 def flownorm_factor(
     e: float, gx: float, gy: float, pu: float, pv: float, fu: float, fv: float, sigma: float
 ) -> float:
-    """FlowNorm factor s ∈ [0, 1] of one residual (flownorm.md §2, the cases the text implies).
+    """FlowNorm factor s ∈ [0, 1] of one residual (docs/tracker.md; the cases the text implies).
 
     e: photometric residual; (gx, gy): target gradient at the projection p' = (pu, pv);
     (fu, fv): flow position p°; sigma: flow uncertainty (level pixels).
@@ -61,7 +61,8 @@ def flownorm_factor(
 def flownorm_factor_literal(
     e: float, gx: float, gy: float, pu: float, pv: float, fu: float, fv: float, sigma: float
 ) -> float:
-    """TEST/BENCHMARK ONLY: the paper's cases as printed (flownorm.md §2, "Why this differs").
+    """TEST/BENCHMARK ONLY: the paper's cases as printed (docs/tracker.md, *Why not the printed
+    cases*).
 
     Same x, v and θ0 as :func:`flownorm_factor`, but s = 1 for cos θ ≤ cos θ0 and
     (cos θ + 1)/(cos θ0 + 1) ≥ 1 for cos θ > cos θ0. Kept only to show in tests and on the pair

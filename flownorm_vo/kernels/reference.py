@@ -3,7 +3,7 @@
 Each function mirrors the kernel of the same name in :mod:`flownorm_vo.kernels.image`,
 :mod:`~flownorm_vo.kernels.flownorm`, :mod:`~flownorm_vo.kernels.photometric` or
 :mod:`~flownorm_vo.kernels.coarse_depth` and is compared against it in the tests; the tracker
-can run on them (``backend="numpy"``) for the speed comparison of ``scripts/bench_tracker.py``.
+can run on them (``impl="numpy"``) for the speed comparison of ``scripts/bench_tracker.py``.
 """
 
 from __future__ import annotations

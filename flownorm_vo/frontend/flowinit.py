@@ -1,4 +1,4 @@
-"""FlowInit (flownorm.md §4) and the flow glue the tracker uses.
+"""FlowInit: the pose that fits the flow, a trial for the tracker (docs/flow.md, *FlowInit*).
 
 FlowInit estimates the host → target pose from the flow positions of host points with
 known inverse depth by robust Gauss-Newton / Levenberg-Marquardt on SE(3):
@@ -7,7 +7,7 @@ known inverse depth by robust Gauss-Newton / Levenberg-Marquardt on SE(3):
 
 with a Huber kernel ρ on the 2-D reprojection distance. The tracker inserts T0 into its
 queue of trial poses (the paper found T0 unstable as the sole initialisation). The
-FlowNorm factor kernel itself lives in ``flownorm_vo/kernels/``.
+FlowNorm factor is elsewhere: ``flownorm_vo/kernels/flownorm.py``.
 
 Convention: T is ``T_target_host`` (host-camera → target-camera coordinates); updates are
 left increments ``T ← exp(δ)·T`` with ``δ = (v, ω)``; pixels in the DSO convention.
