@@ -238,7 +238,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from flownorm_vo.experiments import spec_kind
 
     if spec_kind(args.spec) == "pairs":
-        from flownorm_vo.evaluation.pairs import run_pair_benchmark
+        from flownorm_vo.experiments.pairs.runner import run_pair_benchmark
 
         result = run_pair_benchmark(args.spec, args.out, args.overrides)
         for name, path in sorted(result.get("paths", {}).items()):

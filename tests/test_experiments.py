@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from flownorm_vo.errors import ConfigError
+from flownorm_vo.errors import ConfigError, InputError
 from flownorm_vo.experiments import grid as grid_mod
 from flownorm_vo.experiments import runner as runner_mod
 from flownorm_vo.experiments.grid import expand_grid, prepare_datasets
@@ -312,16 +312,40 @@ def test_report_files(tmp_path: Path) -> None:
     assert "| seq1 | 0.2875 | 2 | 3 |" in text
 
 
-def test_pairs_report(tmp_path: Path) -> None:
+def test_report_reads_the_folder_a_pairs_experiment_wrote(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``flownorm-vo experiment`` on a pairs spec, then ``flownorm-vo report DIR``: the
+    report is the runner's own table, rebuilt from the folder's files."""
+    from flownorm_vo.cli import main
+
+    spec = tmp_path / "tiny_pairs.yaml"
+    spec.write_text(textwrap.dedent("""\
+        experiment: pairs
+        seed: 3
+        methods: [dso, flownorm_oracle]
+        pairs: {count: 2, width: 160, height: 128, points: 400}
+        noise: {perturbations: 1, levels: [{rot_deg: 0, trans: 0}, {rot_deg: 8, trans: 0.05}]}
+        """))
+    out = tmp_path / "pairs"
+    assert main(["experiment", str(spec), "--out", str(out)]) == 0
+    assert main(["report", str(out)]) == 0
+    printed = capsys.readouterr().out.split()
+    md, png = out / "report" / "report.md", out / "report" / "convergence.png"
+    assert printed[-2:] == [str(md), str(png)]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text, written = md.read_text(), (out / "results.md").read_text()
+    assert text.startswith(written)  # same tables, times and targets as the run's own
+    assert "| 8 | 0.05 |" in text and "Success over all levels by the pair's own" in text
+    assert "## Targets" in text and "ms per trial" in text
+    # the results.csv alone is enough when its spec.yaml is beside it
+    assert make_report(out / "results.csv", tmp_path / "rep")[0].read_text() == text
+
+
+def test_pairs_report_without_spec_names_the_missing_file(tmp_path: Path) -> None:
     p = tmp_path / "results.csv"
-    p.write_text("method,rot_noise_deg,trans_noise,trials,successes\n"
-                 "dso,0,0,4,4\ndso,10,0.1,4,1\nflownorm_oracle,0,0,4,4\n"
-                 "flownorm_oracle,10,0.1,4,3\n")
-    md, png = make_report(p, tmp_path / "rep")
-    text = md.read_text()
-    assert "| 10 | 0.1 | 1/4 (25.0 %) | 3/4 (75.0 %) |" in text
-    assert "**5/8 (62.5 %)** | **7/8 (87.5 %)**" in text
-    assert png.stat().st_size > 1000
+    p.write_text("method,rot_noise_deg,trans_noise,trials,successes\ndso,0,0,4,4\n")
+    with pytest.raises(InputError, match=r"spec\.yaml"):
+        make_report(p, tmp_path / "rep")
 
 
 # ------------------------------------------------------------------------------------------

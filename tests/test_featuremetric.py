@@ -11,7 +11,8 @@ import pytest
 
 from flownorm_vo.config import load_config
 from flownorm_vo.errors import ConfigError, InputError
-from flownorm_vo.evaluation import pairs as pb
+from flownorm_vo.experiments.pairs import methods, pair, runner
+from flownorm_vo.experiments.pairs import spec as pspec
 from flownorm_vo.features import make_feature_extractor
 from flownorm_vo.features.base import FeatureExtractor
 from flownorm_vo.features.handcrafted import DescriptorFields, IntensityFeatures
@@ -495,16 +496,16 @@ def test_config_fields_and_errors() -> None:
 
 
 def test_shipped_featuremetric_spec_validates() -> None:
-    spec = load_config(CONFIGS / "pairs_featuremetric.yaml", cls=pb.PairBenchmarkSpec)
-    pb.validate_spec(spec, "pairs_featuremetric.yaml")
+    spec = load_config(CONFIGS / "pairs_featuremetric.yaml", cls=pspec.PairBenchmarkSpec)
+    runner.validate_spec(spec, "pairs_featuremetric.yaml")
     assert {"dso", "fm_dso", "fm_flownorm_oracle"} <= set(spec.methods)
     with pytest.raises(ConfigError, match="features"):
         load_config(CONFIGS / "pairs_featuremetric.yaml", ["features=sift"],
-                    cls=pb.PairBenchmarkSpec)
+                    cls=pspec.PairBenchmarkSpec)
 
 
 def test_tiny_featuremetric_benchmark(tmp_path: Path) -> None:
-    spec = pb.spec_from_dict({
+    spec = runner.spec_from_dict({
         "seed": 1, "methods": ["dso", "fm_dso", "fm_flownorm_oracle", "fm_flowinit_oracle"],
         "baseline": "fm_dso", "compare": "fm_flownorm_oracle",
         "pairs": {"count": 2, "width": 160, "height": 128, "points": 400},
@@ -512,16 +513,16 @@ def test_tiny_featuremetric_benchmark(tmp_path: Path) -> None:
                                                  {"rot_deg": 10.0, "trans": 0.0}]},
         "plot": False,
     })
-    res = pb.run_benchmark(spec)
+    res = runner.run_benchmark(spec)
     assert res.trials.shape == (4, 2) and np.all(res.trials == 4)
     # from the true pose every aligner stays converged
     assert np.all(res.successes[:, 0] == 4)
     # FlowNorm with the oracle flow is no worse than plain at the large level
     assert res.successes[2, 1] >= res.successes[1, 1]
     # the features were extracted once per pair and shared by the three fm methods
-    out = pb.write_outputs(res, tmp_path)
+    out = runner.write_outputs(res, tmp_path)
     assert "fm_flownorm_oracle" in Path(out["table_md"]).read_text()
-    ctx = pb.prepare_pair(spec, 0)
-    tr1, tg1 = pb.feature_context(ctx)
-    tr2, tg2 = pb.feature_context(ctx)
+    ctx = pair.prepare_pair(spec, 0)
+    tr1, tg1 = methods.feature_context(ctx)
+    tr2, tg2 = methods.feature_context(ctx)
     assert tr1 is tr2 and tg1 is tg2 and ctx._features["extract_s"] > 0

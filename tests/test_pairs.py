@@ -12,13 +12,14 @@ import pytest
 
 from flownorm_vo.config import load_config
 from flownorm_vo.errors import ConfigError
-from flownorm_vo.evaluation import pairs as pb
+from flownorm_vo.experiments.pairs import methods, pair, result, runner
+from flownorm_vo.experiments.pairs import spec as pspec
 from flownorm_vo.kernels import photometric as ph
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "experiments"
 
 
-def _literal_oracle(ctx: pb.PairContext, T_start: np.ndarray) -> pb.MethodOutcome:
+def _literal_oracle(ctx: pair.PairContext, T_start: np.ndarray) -> methods.MethodOutcome:
     """TEST ONLY: FlowNorm with the paper's cases exactly as printed (flownorm_factor_literal)."""
     tracker = ctx.tracker
     old = tracker.flow_mode
@@ -27,26 +28,26 @@ def _literal_oracle(ctx: pb.PairContext, T_start: np.ndarray) -> pb.MethodOutcom
         res = tracker.track(ctx.target, [(T_start, (0.0, 0.0))], flow=ctx.flow("oracle"))
     finally:
         tracker.flow_mode = old
-    return pb.MethodOutcome(res.T_target_host, res.success, res.trial_index)
+    return methods.MethodOutcome(res.T_target_host, res.success, res.trial_index)
 
 
-pb.register_method("flownorm_literal_oracle", _literal_oracle)
+methods.register_method("flownorm_literal_oracle", _literal_oracle)
 
 _SEEN: dict[str, list[np.ndarray]] = {"probe_a": [], "probe_b": []}
 
 
-def _probe(name: str) -> pb.MethodFn:
+def _probe(name: str) -> methods.MethodFn:
     """A method that records its start pose and returns it unmoved."""
 
-    def run(ctx: pb.PairContext, T_start: np.ndarray) -> pb.MethodOutcome:
+    def run(ctx: pair.PairContext, T_start: np.ndarray) -> methods.MethodOutcome:
         _SEEN[name].append(T_start.copy())
-        return pb.MethodOutcome(T_start.copy(), True)
+        return methods.MethodOutcome(T_start.copy(), True)
 
     return run
 
 
-pb.register_method("probe_a", _probe("probe_a"))
-pb.register_method("probe_b", _probe("probe_b"))
+methods.register_method("probe_a", _probe("probe_a"))
+methods.register_method("probe_b", _probe("probe_b"))
 
 
 def _levels(*pairs: tuple[float, float]) -> list[dict[str, float]]:
@@ -60,15 +61,15 @@ def test_pose_errors_invert_perturb_pose() -> None:
     rng = np.random.default_rng(3)
     for _ in range(20):
         T = np.eye(4)
-        T[:3, :3] = pb._rotation(rng.standard_normal(3), rng.uniform(0, 1))
+        T[:3, :3] = pair._rotation(rng.standard_normal(3), rng.uniform(0, 1))
         T[:3, 3] = rng.normal(0, 1, 3)
         rot, trans = rng.uniform(0, 60), rng.uniform(0, 2)
-        T0 = pb.perturb_pose(T, rng.standard_normal(3), rng.standard_normal(3), rot, trans)
-        e_rot, e_tr = pb.pose_errors(T0, T)
+        T0 = pair.perturb_pose(T, rng.standard_normal(3), rng.standard_normal(3), rot, trans)
+        e_rot, e_tr = pair.pose_errors(T0, T)
         assert e_rot == pytest.approx(rot, abs=1e-6)
         assert e_tr == pytest.approx(trans, abs=1e-9)
-    assert pb.pose_errors(T, T) == pytest.approx((0.0, 0.0), abs=1e-6)
-    assert pb.pose_errors(np.full((4, 4), np.nan), T) == (np.inf, np.inf)
+    assert pair.pose_errors(T, T) == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert pair.pose_errors(np.full((4, 4), np.nan), T) == (np.inf, np.inf)
 
 
 # ----------------------------------------------------------------------------- spec
@@ -76,8 +77,8 @@ def test_pose_errors_invert_perturb_pose() -> None:
 
 @pytest.mark.parametrize("name", ["pairs.yaml", "pairs_quick.yaml"])
 def test_shipped_specs_load_and_validate(name: str) -> None:
-    spec = load_config(CONFIGS / name, cls=pb.PairBenchmarkSpec)
-    pb.validate_spec(spec, name)
+    spec = load_config(CONFIGS / name, cls=pspec.PairBenchmarkSpec)
+    runner.validate_spec(spec, name)
     levels = spec.noise.levels
     assert max(lv.rot_deg for lv in levels) >= 30.0
     assert max(lv.trans for lv in levels) >= 0.3
@@ -90,19 +91,19 @@ def test_spec_errors_name_key_and_file(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("pairs:\n  cuont: 3\n")
     with pytest.raises(ConfigError, match=r"pairs\.cuont.*bad\.yaml"):
-        load_config(bad, cls=pb.PairBenchmarkSpec)
+        load_config(bad, cls=pspec.PairBenchmarkSpec)
     bad.write_text("noise:\n  perturbations: many\n")
     with pytest.raises(ConfigError, match=r"noise\.perturbations.*bad\.yaml"):
-        load_config(bad, cls=pb.PairBenchmarkSpec)
+        load_config(bad, cls=pspec.PairBenchmarkSpec)
     bad.write_text("methods: [dso, flownorm_nosuchflow]\n")
     with pytest.raises(ConfigError, match=r"methods\[1\].*bad\.yaml.*known methods"):
-        pb.run_pair_benchmark(bad, tmp_path / "out")
+        runner.run_pair_benchmark(bad, tmp_path / "out")
     bad.write_text("noise:\n  levels: [{rot_deg: 0.2, trans: 0.0}]\n")
     with pytest.raises(ConfigError, match=r"noise\.levels\[0\].*success threshold"):
-        pb.run_pair_benchmark(bad, tmp_path / "out")
+        runner.run_pair_benchmark(bad, tmp_path / "out")
     bad.write_text("tracker: {no_such_field: 1}\n")
     with pytest.raises(ConfigError, match=r"'tracker'.*bad\.yaml"):
-        pb.run_pair_benchmark(bad, tmp_path / "out")
+        runner.run_pair_benchmark(bad, tmp_path / "out")
     assert not (tmp_path / "out").exists()
 
 
@@ -110,28 +111,28 @@ def test_dotted_overrides_reach_the_spec() -> None:
     spec = load_config(CONFIGS / "pairs_quick.yaml",
                        ["noise.perturbations=5", "success.max_rotation_deg=1.5",
                         "methods=[dso]", "tracker.flownorm_levels=1"],
-                       cls=pb.PairBenchmarkSpec)
+                       cls=pspec.PairBenchmarkSpec)
     assert spec.noise.perturbations == 5
     assert spec.success.max_rotation_deg == 1.5
     assert spec.methods == ["dso"]
     assert spec.tracker == {"flownorm_levels": 1}
     with pytest.raises(ConfigError, match=r"--set"):
-        load_config(CONFIGS / "pairs_quick.yaml", ["pairs.count=0"], cls=pb.PairBenchmarkSpec)
+        load_config(CONFIGS / "pairs_quick.yaml", ["pairs.count=0"], cls=pspec.PairBenchmarkSpec)
 
 
 def test_methods_are_pluggable_by_name() -> None:
-    names = pb.available_methods()
+    names = methods.available_methods()
     for name in ("dso", "flownorm_oracle", "flownorm_dis", "flowinit_oracle", "flowinit_dis",
                  "flownorm_network", "flowinit_network"):
         assert name in names
     with pytest.raises(KeyError):
-        pb.get_method("flownorm_nosuchsource")
-    pb.register_flow_source("zero_test", lambda ctx: ctx.flow("oracle"))
+        methods.get_method("flownorm_nosuchsource")
+    methods.register_flow_source("zero_test", lambda ctx: ctx.flow("oracle"))
     try:
-        assert callable(pb.get_method("flownorm_zero_test"))
-        assert "flowinit_zero_test" in pb.available_methods()
+        assert callable(methods.get_method("flownorm_zero_test"))
+        assert "flowinit_zero_test" in methods.available_methods()
     finally:
-        del pb._FLOW_SOURCES["zero_test"]
+        del pair.FLOW_SOURCES["zero_test"]
 
 
 # ----------------------------------------------------------------------------- end to end
@@ -148,7 +149,7 @@ def test_tiny_benchmark_writes_csv_table_plot(tmp_path: Path) -> None:
     )
     for v in _SEEN.values():
         v.clear()
-    out = pb.run_pair_benchmark(spec_path, tmp_path / "out", ["plot=true"])
+    out = runner.run_pair_benchmark(spec_path, tmp_path / "out", ["plot=true"])
     paths = out["paths"]
     with open(paths["results_csv"]) as f:
         rows = list(csv.DictReader(f))
@@ -183,8 +184,8 @@ def test_tiny_benchmark_writes_csv_table_plot(tmp_path: Path) -> None:
 def test_benchmark_is_seeded() -> None:
     data = {"seed": 2, "methods": ["dso"], "pairs": {"count": 2}, "plot": False,
             "noise": {"perturbations": 2, "levels": _levels((0, 0), (8, 0.08))}}
-    a = pb.run_benchmark(pb.spec_from_dict(data))
-    b = pb.run_benchmark(pb.spec_from_dict(data))
+    a = runner.run_benchmark(runner.spec_from_dict(data))
+    b = runner.run_benchmark(runner.spec_from_dict(data))
     np.testing.assert_array_equal(a.successes, b.successes)
     assert [r["rot_err_deg"] for r in a.records] == [r["rot_err_deg"] for r in b.records]
     assert [p["rotation_deg"] for p in a.pair_stats] == [p["rotation_deg"] for p in b.pair_stats]
@@ -193,16 +194,17 @@ def test_benchmark_is_seeded() -> None:
 # ----------------------------------------------------------------------------- the basin
 
 
-def _basin(n_pairs: int, levels: list[dict[str, float]], perturbations: int) -> pb.BenchmarkResult:
-    spec = pb.spec_from_dict({
+def _basin(n_pairs: int, levels: list[dict[str, float]],
+           perturbations: int) -> result.BenchmarkResult:
+    spec = runner.spec_from_dict({
         "seed": 1, "methods": ["dso", "flownorm_oracle", "flownorm_literal_oracle"],
         "pairs": {"count": n_pairs}, "plot": False,
         "noise": {"perturbations": perturbations, "levels": levels},
     })
-    return pb.run_benchmark(spec)
+    return runner.run_benchmark(spec)
 
 
-def _assert_literal_is_plain_ours_wider(r: pb.BenchmarkResult, margin: int) -> None:
+def _assert_literal_is_plain_ours_wider(r: result.BenchmarkResult, margin: int) -> None:
     plain, ours, literal = r.successes
     n = r.trials[0]
     # Zero noise: all converge.
@@ -234,11 +236,11 @@ def test_literal_vs_ours_basin_larger() -> None:
 def test_dis_seeded_by_the_start_pose_widens_flownorms_basin() -> None:
     """6 pairs × 2 starts at 10° + 10 % depth (seed 1). Measured: plain 4/12, FlowNorm with
     DIS from zero 6/12, DIS seeded by the start pose (the VO's motion prior) 12/12."""
-    spec = pb.spec_from_dict({
+    spec = runner.spec_from_dict({
         "seed": 1, "methods": ["dso", "flownorm_dis", "flownorm_disprior"],
         "pairs": {"count": 6}, "plot": False,
         "noise": {"perturbations": 2, "levels": _levels((0, 0), (10, 0.1))},
     })
-    r = pb.run_benchmark(spec)
+    r = runner.run_benchmark(spec)
     plain, dis, prior = (int(x[1]) for x in r.successes)
     assert prior >= dis + 3 and prior >= plain + 3, (plain, dis, prior)

@@ -1,5 +1,7 @@
 """Reports of a skip sweep (the paper's Table I, cumulative plot, max-skip bars) and of the
-pair benchmark's results.csv. Markdown + PNG (matplotlib, Agg backend).
+pair benchmark (success per noise level and method, the paper beside ours, the targets,
+convergence plot). Markdown + PNG (matplotlib, Agg backend). The pair benchmark's runner
+writes its results.md and convergence.png with the same functions.
 
 Table I, per sequence and method (flownorm.md §6; reference.md §0):
 
@@ -16,9 +18,9 @@ Table I, per sequence and method (flownorm.md §6; reference.md §0):
 
 from __future__ import annotations
 
-import csv
 import math
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +28,13 @@ from typing import Any
 import numpy as np
 
 from flownorm_vo.errors import InputError
+from flownorm_vo.experiments.pairs.result import (
+    BenchmarkResult,
+    is_pairs_folder,
+    load_benchmark,
+    targets,
+)
+from flownorm_vo.experiments.pairs.spec import PAPER_RESULT, NoiseLevel
 from flownorm_vo.experiments.store import as_float, load_rows
 
 METHOD_ORDER = ("dso", "dso-cpp", "flowinit", "flownorm")
@@ -243,81 +252,143 @@ def plot_max_skips(scores: list[SequenceScore], path: Path) -> Path:
 
 
 # ------------------------------------------------------------------------------------------
-# pair benchmark results.csv
+# the pair benchmark
 # ------------------------------------------------------------------------------------------
 
-PAIR_COLUMNS = ("method", "rot_noise_deg", "trans_noise", "trials", "successes")
+
+def _pct(s: int, n: int) -> str:
+    return f"{100.0 * s / n:.1f} % ({s}/{n})" if n else "–"
 
 
-def is_pairs_csv(path: Path) -> bool:
-    """Whether ``path`` is a pair-benchmark results.csv (by its header)."""
-    if path.suffix != ".csv" or not path.is_file():
-        return False
-    with open(path, newline="") as f:
-        header = next(csv.reader(f), [])
-    return set(PAIR_COLUMNS) <= set(header)
-
-
-def load_pairs_csv(path: Path) -> list[dict[str, Any]]:
-    """Rows of a pair-benchmark results.csv, typed; InputError naming the bad line."""
-    rows = []
-    with open(path, newline="") as f:
-        for i, r in enumerate(csv.DictReader(f), start=2):
-            try:
-                rows.append({"method": r["method"], "rot": float(r["rot_noise_deg"]),
-                             "trans": float(r["trans_noise"]), "trials": int(r["trials"]),
-                             "successes": int(r["successes"])})
-            except (TypeError, ValueError, KeyError) as exc:
-                raise InputError(path, f"bad pair-benchmark row ({exc})", line=i) from exc
-    if not rows:
-        raise InputError(path, "no rows")
-    return rows
-
-
-def pairs_markdown(rows: list[dict[str, Any]]) -> str:
-    """Success rate per noise level (rows) and method (columns), with the total."""
-    methods = list(dict.fromkeys(r["method"] for r in rows))
-    levels = list(dict.fromkeys((r["rot"], r["trans"]) for r in rows))
-    cell = {(r["method"], r["rot"], r["trans"]): r for r in rows}
-    lines = ["| rot noise (deg) | trans noise | " + " | ".join(methods) + " |",
-             "|---:|---:|" + "---:|" * len(methods)]
-    for rot, tr in levels:
-        parts = []
-        for m in methods:
-            r = cell.get((m, rot, tr))
-            if r is None:
-                parts.append("–")
-                continue
-            pct = 100 * r["successes"] / max(r["trials"], 1)
-            parts.append(f"{r['successes']}/{r['trials']} ({pct:.1f} %)")
-        lines.append(f"| {rot:g} | {tr:g} | " + " | ".join(parts) + " |")
-    tot = []
-    for m in methods:
-        s = sum(r["successes"] for r in rows if r["method"] == m)
-        n = sum(r["trials"] for r in rows if r["method"] == m)
-        tot.append(f"**{s}/{n} ({100 * s / max(n, 1):.1f} %)**")
-    lines.append("| **all** | | " + " | ".join(tot) + " |")
+def pair_markdown(result: BenchmarkResult) -> str:
+    """Success rates per noise level (rows) and method (columns), the paper beside ours."""
+    spec = result.spec
+    lines = [
+        "# Pair-convergence benchmark",
+        "",
+        f"{spec.pairs.count} pairs ({spec.pairs.width}×{spec.pairs.height}, relative rotation "
+        f"{spec.pairs.rotation_deg[0]:g}–{spec.pairs.rotation_deg[1]:g}°, translation "
+        f"{spec.pairs.translation_m[0]:g}–{spec.pairs.translation_m[1]:g} m, overlap ≥ "
+        f"{spec.pairs.min_overlap:g}), {spec.noise.perturbations} start poses per pair and "
+        f"level, seed {spec.seed}. Success: rotation error ≤ {spec.success.max_rotation_deg:g}° "
+        f"and translation error ≤ {spec.success.max_translation:g} × scene depth.",
+        "",
+        "| rot noise (°) | trans noise (× depth) | " + " | ".join(result.methods) + " |",
+        "|---:|---:|" + "---:|" * len(result.methods),
+    ]
+    for j, lv in enumerate(spec.noise.levels):
+        cells = [_pct(int(result.successes[m, j]), int(result.trials[m, j]))
+                 for m in range(len(result.methods))]
+        lines.append(f"| {lv.rot_deg:g} | {lv.trans:g} | " + " | ".join(cells) + " |")
+    tot = [_pct(int(result.successes[m].sum()), int(result.trials[m].sum()))
+           for m in range(len(result.methods))]
+    lines.append("| **all levels** | | " + " | ".join(tot) + " |")
+    ms = [f"{1e3 * result.seconds[m] / max(int(result.trials[m].sum()), 1):.1f}"
+          if math.isfinite(result.seconds[m]) else "–" for m in range(len(result.methods))]
+    lines.append("| ms per trial | | " + " | ".join(ms) + " |")
+    if result.records and result.pair_stats:
+        lines += ["", *view_change_table(result)]
+    t = targets(result)
+    if t:
+        pf, pn = PAPER_RESULT["flownorm"]
+        of, on = PAPER_RESULT["original"]
+        lo, hi = spec.noise.levels[t["lowest_level"]], spec.noise.levels[t["highest_level"]]
+        ov = t["overall"]
+        lines += [
+            "",
+            "## The paper beside ours",
+            "",
+            f"| | paper (BA-Net experiment) | ours, all levels (`{t['compare']}` vs "
+            f"`{t['baseline']}`) |",
+            "|---|---:|---:|",
+            f"| FlowNorm | {100 * pf / pn:.1f} % ({pf}/{pn}) | {100 * ov['compare']:.1f} % |",
+            f"| original | {100 * of / on:.1f} % ({of}/{on}) | {100 * ov['baseline']:.1f} % |",
+            f"| ratio | {pf / of:.2f} | {ov['ratio']:.2f} |",
+            "",
+            "## Targets",
+            "",
+            f"- highest level ({hi.rot_deg:g}°, {hi.trans:g}): `{t['compare']}` "
+            f"{100 * t['high']['compare']:.1f} % vs `{t['baseline']}` "
+            f"{100 * t['high']['baseline']:.1f} %, ratio {t['high']['ratio']:.2f} "
+            f"(target ≥ 1.30): **{'met' if t['high']['pass'] else 'NOT met'}**",
+            f"- lowest level ({lo.rot_deg:g}°, {lo.trans:g}): `{t['compare']}` "
+            f"{100 * t['low']['compare']:.1f} % vs `{t['baseline']}` "
+            f"{100 * t['low']['baseline']:.1f} % (target: no worse): "
+            f"**{'met' if t['low']['pass'] else 'NOT met'}**",
+        ]
+    if math.isfinite(result.wall_s):
+        lines += ["", f"Wall time {result.wall_s:.0f} s."]
     return "\n".join(lines) + "\n"
 
 
-def plot_pairs(rows: list[dict[str, Any]], path: Path) -> Path:
-    """Success rate against noise level (x: levels in file order), one line per method."""
+def view_change_table(result: BenchmarkResult, edges: Sequence[float] = (0.0, 10.0, 20.0, 90.0)
+                      ) -> list[str]:
+    """Markdown lines: success over all levels per bucket of the pair's own rotation."""
+    rot = np.array([ps["rotation_deg"] for ps in result.pair_stats])
+    ov = np.array([ps["overlap"] for ps in result.pair_stats])
+    bucket = np.digitize(rot, edges[1:-1])
+    n_b = len(edges) - 1
+    counts = np.zeros((len(result.methods), n_b, 2), np.int64)
+    index = {m: i for i, m in enumerate(result.methods)}
+    for r in result.records:
+        c = counts[index[r["method"]], bucket[r["pair"]]]
+        c[0] += 1
+        c[1] += r["success"]
+    lines = ["Success over all levels by the pair's own view change:", "",
+             "| pair rotation | pairs | overlap (min–median) | " + " | ".join(result.methods)
+             + " |", "|---|---:|---:|" + "---:|" * len(result.methods)]
+    for b in range(n_b):
+        sel = bucket == b
+        if not sel.any():
+            continue
+        top = edges[b + 1] if b < n_b - 1 else max(result.spec.pairs.rotation_deg[1], edges[b])
+        hi = f"{top:g}°"
+        cells = [_pct(int(counts[m, b, 1]), int(counts[m, b, 0]))
+                 for m in range(len(result.methods))]
+        lines.append(f"| {edges[b]:g}°–{hi} | {int(sel.sum())} | {ov[sel].min():.2f}–"
+                     f"{np.median(ov[sel]):.2f} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _sweeps(levels: Sequence[NoiseLevel]) -> dict[str, list[int]]:
+    """Level indices per sweep: rotation only, translation only, both (the origin in each)."""
+    zero = [j for j, lv in enumerate(levels) if lv.rot_deg == 0 and lv.trans == 0]
+    out = {
+        "rotation": [j for j, lv in enumerate(levels) if lv.rot_deg > 0 and lv.trans == 0],
+        "translation": [j for j, lv in enumerate(levels) if lv.rot_deg == 0 and lv.trans > 0],
+        "combined": [j for j, lv in enumerate(levels) if lv.rot_deg > 0 and lv.trans > 0],
+    }
+    return {k: zero + v for k, v in out.items() if v}
+
+
+def plot_pair_convergence(result: BenchmarkResult, path: Path) -> Path:
+    """Convergence rate versus noise, one panel per sweep (matplotlib, Agg backend)."""
     plt = _pyplot()
-    methods = list(dict.fromkeys(r["method"] for r in rows))
-    levels = list(dict.fromkeys((r["rot"], r["trans"]) for r in rows))
-    cell = {(r["method"], r["rot"], r["trans"]): r for r in rows}
-    x = np.arange(len(levels))
-    fig, ax = plt.subplots(figsize=(max(6.4, 0.7 * len(levels) + 2), 4.2))
-    for m in methods:
-        y = [100 * cell[(m, *lv)]["successes"] / max(cell[(m, *lv)]["trials"], 1)
-             if (m, *lv) in cell else np.nan for lv in levels]
-        ax.plot(x, y, marker="o", label=m)
-    ax.set_xticks(x, [f"{r:g}°/{t:g}" for r, t in levels], rotation=30, ha="right")
-    ax.set_xlabel("start-pose noise (rotation / translation)")
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(-2, 102)
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize="small")
+    levels = result.spec.noise.levels
+    sweeps = _sweeps(levels) or {"all": list(range(len(levels)))}
+    fig, axes = plt.subplots(1, len(sweeps), figsize=(4.6 * len(sweeps), 3.8), squeeze=False)
+    for ax, (kind, idx) in zip(axes[0], sweeps.items()):
+        idx = sorted(idx, key=lambda j: (levels[j].rot_deg, levels[j].trans))
+        if kind == "translation":
+            x = [100 * levels[j].trans for j in idx]
+            ax.set_xlabel("translation noise (% of scene depth)")
+        else:
+            x = [levels[j].rot_deg for j in idx]
+            ax.set_xlabel("rotation noise (°)" + (" + translation noise" if kind == "combined"
+                                                  else ""))
+        if kind == "combined":
+            ax.set_xticks(x, [f"{levels[j].rot_deg:g}°\n{100 * levels[j].trans:g}%" for j in idx],
+                          fontsize=7)
+        for name in result.methods:
+            y = [100 * result.rate(name, j) for j in idx]
+            ax.plot(x, y, marker="o", ms=3, label=name)
+        ax.set_ylim(-2, 102)
+        ax.set_ylabel("success rate (%)")
+        ax.set_title(f"{kind} noise")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8, loc="lower left")
+    fig.suptitle(f"pair convergence ({result.spec.pairs.count} pairs × "
+                 f"{result.spec.noise.perturbations} starts per level)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -339,22 +410,22 @@ def _acceptable_factor(results: Path) -> float:
 
 
 def make_report(results_path: str | Path, out_dir: str | Path | None = None) -> list[Path]:
-    """Write the report of a skip sweep or of a pair-benchmark results.csv; return its files.
+    """Write the report of a skip sweep or of a pair benchmark; return its files.
 
     results_path: an experiment folder, its results.jsonl / results.csv, or a pair
-    benchmark's results.csv (recognised by its columns). out_dir: default
-    ``<experiment folder>/report``. Files: report.md + PNG plots.
+    benchmark's folder or results.csv (recognised by its columns; needs the spec.yaml
+    beside it). out_dir: default ``<experiment folder>/report``. Files: report.md + PNG
+    plots.
     """
     src = Path(results_path)
     folder = src if src.is_dir() else src.parent
     out = Path(out_dir) if out_dir is not None else folder / "report"
     out.mkdir(parents=True, exist_ok=True)
-    if is_pairs_csv(src):
-        prow = load_pairs_csv(src)
-        md = out / "pairs_report.md"
-        png = plot_pairs(prow, out / "pairs_success.png")
-        md.write_text(f"# Pair benchmark\n\nFrom `{src}`.\n\n{pairs_markdown(prow)}\n"
-                      f"![success rate]({png.name})\n")
+    if is_pairs_folder(src):
+        result = load_benchmark(src)
+        md = out / "report.md"
+        png = plot_pair_convergence(result, out / "convergence.png")
+        md.write_text(pair_markdown(result) + f"\n![convergence]({png.name})\n")
         return [md, png]
     rows = load_rows(src)
     if not rows:

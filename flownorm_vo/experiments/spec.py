@@ -8,7 +8,7 @@ machinery (:func:`flownorm_vo.config.from_dict`), so unknown keys and wrong type
 (``--set skips=[1,4] --set repetitions=1``).
 
 The top-level ``experiment`` key says which runner a spec belongs to: ``skip_sweep``
-(this package) or ``pairs`` (:mod:`flownorm_vo.evaluation.pairs`); :func:`spec_kind`
+(this package) or ``pairs`` (:mod:`flownorm_vo.experiments.pairs`); :func:`spec_kind`
 reads it without validating the rest, so a CLI can dispatch.
 """
 

@@ -2,7 +2,7 @@
 
 Resume: a run whose row (same run hash) is already in the store is not run again; a
 failing run is recorded and the rest go on. Pair-benchmark specs (``experiment: pairs``)
-are handed to :func:`flownorm_vo.evaluation.pairs.run_pair_benchmark`.
+are handed to :func:`flownorm_vo.experiments.pairs.runner.run_pair_benchmark`.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def run_experiment(
     """
     out = Path(out_dir)
     if spec_kind(spec_path) == "pairs":
-        from flownorm_vo.evaluation.pairs import run_pair_benchmark
+        from flownorm_vo.experiments.pairs.runner import run_pair_benchmark
 
         run_pair_benchmark(spec_path, out, overrides=tuple(overrides))
         return out / "results.csv"

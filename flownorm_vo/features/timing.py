@@ -16,7 +16,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from flownorm_vo.config import load_config
-from flownorm_vo.evaluation import pairs as pb
+from flownorm_vo.experiments.pairs import pair
+from flownorm_vo.experiments.pairs import spec as pspec
 from flownorm_vo.features import make_feature_extractor
 from flownorm_vo.features.pyramid import FeaturePyramid
 from flownorm_vo.frontend.feature_tracker import FeatureTracker
@@ -49,7 +50,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--spec", default="configs/experiments/pairs_featuremetric.yaml")
     args = ap.parse_args(argv)
     spec = load_config(args.spec, [f"pairs.count={args.pairs}", f"features={args.features}"],
-                       cls=pb.PairBenchmarkSpec)
+                       cls=pspec.PairBenchmarkSpec)
     extractor = make_feature_extractor(args.features)
     extract_s: list[float] = []
     align_s: dict[str, list[float]] = {"single": [], "pattern": []}
@@ -58,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     n_points = {"single": 0, "pattern": 0}
     trials = 0
     for i in range(args.pairs):
-        ctx = pb.prepare_pair(spec, i)
+        ctx = pair.prepare_pair(spec, i)
         FeaturePyramid(ctx.host, extractor)  # warm-up (compilation, caches)
         t0 = time.perf_counter()
         fh = FeaturePyramid(ctx.host, extractor)
@@ -81,14 +82,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         rng = np.random.default_rng(i)
         for rot, trans in LEVELS:
             for _ in range(3):
-                T0 = pb.perturb_pose(ctx.pair.T_b_a, rng.standard_normal(3),
+                T0 = pair.perturb_pose(ctx.pair.T_b_a, rng.standard_normal(3),
                                      rng.standard_normal(3), rot, trans * ctx.depth_scale)
                 trials += 1
                 for kind, tr in trackers.items():
                     t0 = time.perf_counter()
                     res = tr.track(ft, [(T0, (0.0, 0.0))])
                     align_s[kind].append(time.perf_counter() - t0)
-                    e_rot, e_tr = pb.pose_errors(res.T_target_host, ctx.pair.T_b_a)
+                    e_rot, e_tr = pair.pose_errors(res.T_target_host, ctx.pair.T_b_a)
                     success[kind] += bool(res.success and e_rot <= spec.success.max_rotation_deg
                                           and e_tr / ctx.depth_scale
                                           <= spec.success.max_translation)
