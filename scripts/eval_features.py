@@ -11,7 +11,7 @@ aligner uses (features only: one intensity pixel has a rank-1 Hessian):
 * coarse-to-fine: 5 iterations on each of levels 3..0, converged when within 1 level-0 px.
 
 Pairs: ``pair_seed(seed, split=2, i)`` (the test split; training uses split 0, validation
-split 1), rendered by ``flownorm_vo.flow.train.fixed_set`` without augmentation;
+split 1), rendered by ``flownorm_vo.training_data.fixed_set`` without augmentation;
 ``--photometric`` applies the training's camera effects (exposure, response, vignette,
 noise) to each held-out pair, independently drawn per image.
 
@@ -33,7 +33,7 @@ import torch
 from flownorm_vo.features import make_feature_extractor
 from flownorm_vo.features.network import DEFAULT_WEIGHTS, N_LEVELS, LearnedFeatures
 from flownorm_vo.features.train import VAL_OFFSETS, evaluate_pairs, intensity_levels
-from flownorm_vo.flow.train import (
+from flownorm_vo.training_data import (
     SPLIT_TEST,
     DataConfig,
     augment_photometric,
@@ -58,7 +58,7 @@ def inference_ms(extractor: LearnedFeatures, size: tuple[int, int], repeats: int
 def render_pairs(seed: int, n: int, width: int, height: int, data: DataConfig
                  ) -> list[dict[str, np.ndarray]]:
     """Test-split pairs at another size than the renderer's 320x240: the mode draw of
-    ``flow.train.make_sample`` (same DataConfig ranges), no augmentation."""
+    ``training_data.make_sample`` (same DataConfig ranges), no augmentation."""
     from flownorm_vo.synth import make_pair
 
     out = []

@@ -31,7 +31,8 @@ from flownorm_vo.flow.dis import DisFlowSource
 from flownorm_vo.flow.metrics import endpoint_errors
 from flownorm_vo.flow.network import FlowNet, NetworkConfig
 from flownorm_vo.flow.network_source import DEFAULT_WEIGHTS, NetworkFlowSource
-from flownorm_vo.flow.train import SPLIT_TEST, DataConfig, downsample_flow, make_sample, pair_seed
+from flownorm_vo.flow.train import downsample_flow
+from flownorm_vo.training_data import SPLIT_TEST, DataConfig, make_sample, pair_seed
 
 BINS = ((0.0, 4.0), (4.0, 16.0), (16.0, 48.0), (48.0, np.inf))  # |F_gt| in 320×240 px
 

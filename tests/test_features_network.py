@@ -231,7 +231,7 @@ def test_shipped_features_beat_intensity_on_held_out_pairs() -> None:
     """Two held-out rendered pairs (test split, no photometric change: intensity's best
     case), start 16 px from the truth: the learned features converge more often than
     intensity, both on DSO's pattern and with one feature vector per point."""
-    from flownorm_vo.flow.train import SPLIT_TEST, DataConfig, fixed_set
+    from flownorm_vo.training_data import SPLIT_TEST, DataConfig, fixed_set
 
     samples = fixed_set(0, SPLIT_TEST, 2, DataConfig())
     feats = LearnedFeatures(DEFAULT_WEIGHTS)

@@ -248,7 +248,7 @@ def test_tiny_training_run_lowers_the_loss() -> None:
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
 def test_shipped_weights_beat_zero_flow_on_rendered_pairs() -> None:
     from flownorm_vo.flow.metrics import epe
-    from flownorm_vo.flow.train import SPLIT_TEST, DataConfig, make_sample, pair_seed
+    from flownorm_vo.training_data import SPLIT_TEST, DataConfig, make_sample, pair_seed
 
     src = NetworkFlowSource(DEFAULT_WEIGHTS)
     assert 0.0 < src.sigma < 50.0

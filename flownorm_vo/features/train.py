@@ -1,9 +1,9 @@
 """Training of the learned feature pyramid (``python -m flownorm_vo.features.train CONFIG``).
 
-Data: the flow network's rendered pairs (:func:`flownorm_vo.flow.train.make_sample`: random
-textured rooms, hand-held and random view-change pairs, photometric augmentation, ground-
-truth flow with occlusions removed), seeds from :func:`~flownorm_vo.flow.train.pair_seed`
-(split 0 training, 1 validation, 2 test: disjoint).
+Data: the flow network's rendered pairs (:mod:`flownorm_vo.training_data`: random textured
+rooms, hand-held and random view-change pairs, photometric augmentation, ground-truth flow
+with occlusions removed), seeds from :func:`~flownorm_vo.training_data.pair_seed` (split 0
+training, 1 validation, 2 test: disjoint).
 
 Loss (GN-Net, von Stumberg et al. 2020), at every pyramid level l (host points on the
 integer grid of level l, ground truth = the block-averaged flow / 2^l):
@@ -35,7 +35,7 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,15 +47,8 @@ import torch.nn.functional as F
 from flownorm_vo.checkpoints import lr_at, save_checkpoint
 from flownorm_vo.config import dump_config, load_config, option, to_dict
 from flownorm_vo.features.network import N_LEVELS, FeatureNet, FeatureNetConfig
-from flownorm_vo.flow.train import (
-    SPLIT_TRAIN,
-    SPLIT_VAL,
-    DataConfig,
-    downsample_flow,
-    fixed_set,
-    make_sample,
-    pair_seed,
-)
+from flownorm_vo.flow.train import downsample_flow
+from flownorm_vo.training_data import SPLIT_VAL, DataConfig, fixed_set, training_loader
 
 log = logging.getLogger(__name__)
 
@@ -446,29 +439,6 @@ def evaluate_pairs(extractors: Mapping[str, Callable[[np.ndarray], list[np.ndarr
 # ----------------------------------------------------------------------------- loop
 
 
-class _PairStream(torch.utils.data.IterableDataset):
-    """Endless augmented training pairs from index ``start`` (resume continues the stream)."""
-
-    def __init__(self, seed: int, cfg: DataConfig, start: int) -> None:
-        super().__init__()
-        self.seed, self.cfg, self.start = seed, cfg, start
-
-    def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
-        info = torch.utils.data.get_worker_info()
-        wid, nw = (0, 1) if info is None else (info.id, info.num_workers)
-        index = self.start + wid
-        while True:
-            s = make_sample(pair_seed(self.seed, SPLIT_TRAIN, index), self.cfg)
-            yield {k: s[k] for k in ("images", "flow", "valid")}
-            index += nw
-
-
-def _worker_init(_: int) -> None:
-    torch.set_num_threads(1)
-
-
-
-
 VAL_OFFSETS = (1.0, 2.0, 4.0, 8.0, 16.0)
 
 
@@ -502,10 +472,8 @@ def train(cfg: FeatureTrainConfig) -> dict[str, Any]:
     model.train()
     val = fixed_set(cfg.seed, SPLIT_VAL, cfg.val_pairs, cfg.data)
     it0 = state["iteration"]
-    stream = _PairStream(cfg.seed, cfg.data, start=it0 * cfg.batch_size)
-    loader = torch.utils.data.DataLoader(stream, batch_size=cfg.batch_size,
-                                         num_workers=cfg.workers, worker_init_fn=_worker_init,
-                                         persistent_workers=cfg.workers > 0)
+    loader = training_loader(cfg.seed, cfg.data, it0 * cfg.batch_size, cfg.batch_size,
+                             cfg.workers, keys=("images", "flow", "valid"))
     bar = tqdm(total=cfg.iterations, initial=it0, disable=not cfg.progress,
                dynamic_ncols=True, mininterval=10.0, file=sys.stderr)
     t_start = time.monotonic()
@@ -641,7 +609,7 @@ def ship_card(cfg: FeatureTrainConfig, checkpoint: Path, evals: Sequence[str | P
         "params": sum(p.numel() for p in FeatureNet(net).parameters()),
         "recipe": {"loss": "GN-Net: one-step Gauss-Newton NLL + pixel-wise contrastive, "
                            "all 4 levels",
-                   "renderer": "flownorm_vo.flow.train.make_sample (synth.make_pair, "
+                   "renderer": "flownorm_vo.training_data.make_sample (synth.make_pair, "
                                "320x240, augmented)",
                    "train_seeds": "pair_seed(seed, split=0, i), consecutive i",
                    "config": to_dict(cfg)},
