@@ -43,8 +43,8 @@ from flownorm_vo.frontend.flowinit import flowinit_trial
 from flownorm_vo.frontend.initializer import Initializer
 from flownorm_vo.frontend.keyframes import needs_keyframe
 from flownorm_vo.frontend.pyramid import Pyramid
+from flownorm_vo.frontend.reference_keyframe import TrackingReference
 from flownorm_vo.frontend.tracker import TrackResult
-from flownorm_vo.frontend.tracking_reference import TrackingReference
 from flownorm_vo.frontend.trials import trial_ladder
 from flownorm_vo.frontend.visuals import tracking_visuals
 from flownorm_vo.output.base import FrameResult, KeyframeRecord, Sink

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from flownorm_vo.frontend.activation import distance_map, spacing_select, spacing_select_ref
+from flownorm_vo.frontend import activation_reference
+from flownorm_vo.frontend.activation import distance_map, spacing_select
 
 
 def test_kernel_matches_twin() -> None:
@@ -16,7 +17,7 @@ def test_kernel_matches_twin() -> None:
     d1 = distance_map(occ)
     d2 = d1.copy()
     np.testing.assert_array_equal(spacing_select(d1, xs, ys, types, 1.5),
-                                  spacing_select_ref(d2, xs, ys, types, 1.5))
+                                  activation_reference.spacing_select(d2, xs, ys, types, 1.5))
     np.testing.assert_allclose(d1, d2, atol=1e-5)
 
 

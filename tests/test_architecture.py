@@ -146,3 +146,18 @@ def test_frame_loop_module_stays_small() -> None:
     ladder and helpers live in their packages (issue #17: at most 400 lines)."""
     n = len((PACKAGE_DIR / "system.py").read_text().splitlines())
     assert n <= 400, f"system.py has {n} lines"
+
+
+def test_numpy_twins_follow_one_convention() -> None:
+    """docs/architecture.md: the twins of ``pkg/mod.py`` live in ``pkg/mod_reference.py``
+    (same function names); no inline ``*_ref`` twins, no catch-all ``reference.py``."""
+    twins = sorted(PACKAGE_DIR.rglob("*_reference.py"))
+    assert len(twins) >= 10
+    for path in twins:
+        mirrored = path.with_name(path.name.removesuffix("_reference.py") + ".py")
+        assert mirrored.is_file(), f"{path.relative_to(PACKAGE_DIR)} mirrors no module"
+    assert not list(PACKAGE_DIR.rglob("reference.py"))
+    inline = [f"{p.relative_to(PACKAGE_DIR)}:{n.name}" for p in PACKAGE_DIR.rglob("*.py")
+              for n in ast.walk(ast.parse(p.read_text()))
+              if isinstance(n, ast.FunctionDef) and n.name.endswith("_ref")]
+    assert not inline, f"inline twins: {inline}"

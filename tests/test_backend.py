@@ -9,7 +9,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flownorm_vo.backend import reference as ref
+from flownorm_vo.backend import linearize_reference as lin_ref
+from flownorm_vo.backend import optimizer_reference as opt_ref
 from flownorm_vo.backend.linearize import NF, PAIR_IN, linearize_window, relative_pieces
 from flownorm_vo.backend.optimizer import (
     WindowBA,
@@ -97,7 +98,7 @@ def test_linearize_kernel_matches_numpy_twin(fej: bool) -> None:
     out = linearize_window(prob.u, prob.v, prob.idepth, prob.host, prob.color, prob.weight,
                            prob.img3, prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0, True,
                            T_lin)
-    twin = ref.linearize_window_reference(prob, 9.0, T_lin=T_lin if fej else None)
+    twin = lin_ref.linearize_window(prob, 9.0, T_lin=T_lin if fej else None)
     if fej:  # the Jacobians moved, the residuals (energies, states) did not
         plain = linearize_window(prob.u, prob.v, prob.idepth, prob.host, prob.color,
                                  prob.weight, prob.img3, prob.T_cw, prob.aff, prob.energy_th,
@@ -118,15 +119,15 @@ def test_outlier_threshold_marks_pairs() -> None:
     prob.color[:5] += 80.0  # five points with a wrong host intensity
     prob.energy_th[:] = 512.0
     lin = linearize(prob, 9.0)
-    twin_state, _ = ref.pair_states_reference(
-        prob, ref.pattern_residuals_reference(prob, prob.T_cw, prob.aff, prob.idepth, 9.0))
+    twin_state, _ = lin_ref.pair_states(
+        prob, lin_ref.pattern_residuals(prob, prob.T_cw, prob.aff, prob.idepth, 9.0))
     assert (lin.state == twin_state).all()
     drop = outlier_points(lin, prob.idepth, 1)
     assert drop[:5].all() and drop[5:].mean() < 0.1
 
 
 def _in_rows(prob: WindowProblem, T_cw, aff, idepth, mask) -> np.ndarray:
-    P = ref.pattern_residuals_reference(prob, T_cw, aff, idepth, 9.0)
+    P = lin_ref.pattern_residuals(prob, T_cw, aff, idepth, 9.0)
     return P["r"][mask]
 
 
@@ -137,7 +138,7 @@ def test_jacobians_match_central_differences() -> None:
     y, x = np.mgrid[0:H, 0:W].astype(np.float32)
     for f, (a, b, c) in enumerate([(0.7, -0.4, 60.0), (0.9, 0.5, 40.0), (-0.6, 0.8, 150.0)]):
         prob.img3[f] = np.stack([a * x + b * y + c, np.full_like(x, a), np.full_like(x, b)], -1)
-    _, _, J, _Wt, r0 = ref.dense_system_reference(prob, 9.0)
+    _, _, J, _Wt, r0 = opt_ref.dense_system(prob, 9.0)
     lin = linearize(prob, 9.0)
     mask = np.repeat((lin.state == PAIR_IN)[..., None], 8, axis=2)
     r_check = _in_rows(prob, prob.T_cw, prob.aff, prob.idepth, mask)
@@ -178,7 +179,7 @@ def test_jacobians_match_central_differences() -> None:
 def test_accumulated_hessian_equals_dense() -> None:
     prob, _ = problem(4)
     lin = linearize(prob, 9.0)
-    Hd, bd, *_ = ref.dense_system_reference(prob, 9.0)
+    Hd, bd, *_ = opt_ref.dense_system(prob, 9.0)
     F = prob.n_frames
     nf = NF * F
     H, b, M = frame_system(prob, lin, (0.0, 0.0))
@@ -206,12 +207,12 @@ def test_schur_solve_equals_dense_solve(lam: float) -> None:
     prob, _ = problem(5, F=4)
     prob.idepth *= np.random.default_rng(6).uniform(0.9, 1.1, prob.n_points)
     lin = linearize(prob, 9.0)
-    Hd, bd, *_ = ref.dense_system_reference(prob, 9.0)
+    Hd, bd, *_ = opt_ref.dense_system(prob, 9.0)
     prior = (1e4, 1e2)
     n = scale_null_vector(prob.T_cw, prob.anchor)
     w = 1e3 * np.abs(np.diag(Hd)).max()
     x_F, x_d = solve_step(prob, lin, lam, prior, True, scale_weight=w)
-    y_F, y_d = ref.dense_step_reference(prob, Hd, bd, lam, prior, n, w)
+    y_F, y_d = opt_ref.dense_step(prob, Hd, bd, lam, prior, n, w)
     np.testing.assert_allclose(x_F, y_F, rtol=1e-6, atol=1e-9 * np.abs(y_F).max())
     np.testing.assert_allclose(x_d, y_d, rtol=1e-6, atol=1e-9 * np.abs(y_d).max())
     a = prob.anchor

@@ -152,7 +152,7 @@ def test_shipped_weights_load_with_card() -> None:
 
 
 def test_central_gradients_match_the_image_kernel_twin() -> None:
-    from flownorm_vo.kernels.reference import level_image
+    from flownorm_vo.kernels.image_reference import level_image
 
     img = _textured(np.random.default_rng(6), 20, 28)
     img3, _ = level_image(img)

@@ -7,13 +7,13 @@ import pytest
 import torch
 
 from flownorm_vo.errors import InputError
+from flownorm_vo.flow import network_reference
 from flownorm_vo.flow.base import FlowField
 from flownorm_vo.flow.network import (
     FLOW_SCALE,
     FlowNet,
     NetworkConfig,
     correlation,
-    correlation_ref,
     count_flops,
     warp,
 )
@@ -47,12 +47,12 @@ def test_correlation_matches_reference_forward_and_gradient() -> None:
     f1 = torch.randn(2, 3, 6, 7, generator=g, dtype=torch.float64, requires_grad=True)
     f2 = torch.randn(2, 3, 6, 7, generator=g, dtype=torch.float64, requires_grad=True)
     out = correlation(f1, f2, 3)
-    ref = correlation_ref(f1, f2, 3)
+    ref = network_reference.correlation(f1, f2, 3)
     assert out.shape == (2, 49, 6, 7)
     torch.testing.assert_close(out, ref)
     w = torch.randn(out.shape, generator=g, dtype=torch.float64)
     ga = torch.autograd.grad((out * w).sum(), (f1, f2))
-    gb = torch.autograd.grad((correlation_ref(f1, f2, 3) * w).sum(), (f1, f2))
+    gb = torch.autograd.grad((network_reference.correlation(f1, f2, 3) * w).sum(), (f1, f2))
     for a, b in zip(ga, gb):
         torch.testing.assert_close(a, b)
 
@@ -63,10 +63,10 @@ def test_correlation_numba_kernel_matches_reference() -> None:
     f2 = torch.randn(2, 5, 9, 11, generator=g)
     with torch.inference_mode():  # float32 CPU, no grad: the numba kernel path
         out = correlation(f1, f2, 3)
-    torch.testing.assert_close(out, correlation_ref(f1, f2, 3), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(out, network_reference.correlation(f1, f2, 3), atol=1e-6, rtol=1e-5)
     with torch.inference_mode():  # other dtypes: the torch loop
         out64 = correlation(f1.double(), f2.double(), 2)
-    torch.testing.assert_close(out64, correlation_ref(f1.double(), f2.double(), 2))
+    torch.testing.assert_close(out64, network_reference.correlation(f1.double(), f2.double(), 2))
 
 
 def test_correlation_peak_at_true_shift() -> None:

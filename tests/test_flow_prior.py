@@ -5,14 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from flownorm_vo.flow import prior_reference as prior_ref
 from flownorm_vo.flow.base import FlowField
 from flownorm_vo.flow.dis import DisFlowSource
 from flownorm_vo.flow.prior import (
     MotionPrior,
     cell_idepth,
-    cell_idepth_ref,
     prior_flow,
-    prior_flow_ref,
 )
 from flownorm_vo.flow.worker import FlowWorker
 from flownorm_vo.synth.plane import pose, texture, warp_plane
@@ -47,7 +46,7 @@ def test_cell_idepth_matches_twin_and_fills_holes() -> None:
     d[3] = np.nan
     d[4] = -1.0  # ignored
     a = cell_idepth(u, v, d, (W, H), (20, 15))
-    b = cell_idepth_ref(u, v, d, (W, H), (20, 15))
+    b = prior_ref.cell_idepth(u, v, d, (W, H), (20, 15))
     np.testing.assert_allclose(a, b, rtol=1e-12)
     assert np.all(np.isfinite(a)) and a.min() >= 0.2 and a.max() <= 1.0
 
@@ -63,7 +62,7 @@ def test_prior_flow_is_the_exact_flow_of_a_plane_and_matches_twin() -> None:
     cmap = cell_idepth(u, v, d, (W, H), (20, 15))
     for grid in ((W, H), (160, 120)):
         got = prior_flow(cmap, T, K, (W, H), grid)
-        np.testing.assert_allclose(got, prior_flow_ref(cmap, T, K, (W, H), grid), atol=1e-4)
+        np.testing.assert_allclose(got, prior_ref.prior_flow(cmap, T, K, (W, H), grid), atol=1e-4)
     np.testing.assert_allclose(prior_flow(cmap, T, K, (W, H), (W, H)), _plane_flow(T),
                                atol=1e-3)
     # a half-size grid carries half-size vectors of the same motion

@@ -12,6 +12,7 @@ from flownorm_vo.flow import (
     FlowField,
     FlowSource,
     OracleFlowSource,
+    base_reference,
     epe,
     fill_invalid,
     fl_all,
@@ -20,7 +21,7 @@ from flownorm_vo.flow import (
     resize_flow,
     rms_epe,
 )
-from flownorm_vo.flow.base import sample_flow_bilinear, sample_flow_bilinear_ref
+from flownorm_vo.flow.base import sample_flow_bilinear
 from flownorm_vo.flow.dis import MEASURED_SIGMA, to_uint8
 from flownorm_vo.geometry.lie import se3_exp
 
@@ -52,7 +53,7 @@ def test_bilinear_kernel_matches_numpy_twin():
     v = rng.uniform(-3.0, 16.0, 500)
     u[:5] = np.nan
     a = sample_flow_bilinear(flow, u, v)
-    b = sample_flow_bilinear_ref(flow, u, v)
+    b = base_reference.sample_flow_bilinear(flow, u, v)
     assert np.all(np.isnan(a[:5])) and np.all(np.isnan(b[:5]))
     np.testing.assert_allclose(a[5:], b[5:], atol=1e-6)
     # integer positions return the stored vectors exactly

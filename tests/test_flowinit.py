@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 
 from flownorm_vo.flow import FlowField, flow_from_depth, resize_flow
+from flownorm_vo.frontend import flowinit_reference as fi_ref
 from flownorm_vo.frontend.flowinit import (
     flowinit_accumulate,
-    flowinit_accumulate_ref,
     flowinit_from_field,
     flowinit_pose,
-    flowinit_residuals_jacobians_ref,
 )
 from flownorm_vo.geometry.lie import se3_exp, se3_log
 
@@ -20,7 +19,7 @@ W, H = 640, 480
 
 
 def _project(pts: np.ndarray, idepth: np.ndarray, T: np.ndarray) -> np.ndarray:
-    r, _, front = flowinit_residuals_jacobians_ref(pts, idepth, np.zeros_like(pts), K, T)
+    r, _, front = fi_ref.flowinit_residuals_jacobians(pts, idepth, np.zeros_like(pts), K, T)
     assert front.all()
     return r  # residual against p° = 0 is the projection itself
 
@@ -52,13 +51,13 @@ def test_jacobian_matches_central_differences():
     pts, d = _scene(rng, 30, T)
     d[0] = 0.0  # a point at infinity: translation columns vanish
     fp = rng.uniform(0, 600, (30, 2))
-    _, J, _ = flowinit_residuals_jacobians_ref(pts, d, fp, K, T)
+    _, J, _ = fi_ref.flowinit_residuals_jacobians(pts, d, fp, K, T)
     eps = 1e-6
     for k in range(6):
         dp = np.zeros(6)
         dp[k] = eps
-        rp, _, _ = flowinit_residuals_jacobians_ref(pts, d, fp, K, se3_exp(dp) @ T)
-        rm, _, _ = flowinit_residuals_jacobians_ref(pts, d, fp, K, se3_exp(-dp) @ T)
+        rp, _, _ = fi_ref.flowinit_residuals_jacobians(pts, d, fp, K, se3_exp(dp) @ T)
+        rm, _, _ = fi_ref.flowinit_residuals_jacobians(pts, d, fp, K, se3_exp(-dp) @ T)
         np.testing.assert_allclose(J[:, :, k], (rp - rm) / (2 * eps), rtol=1e-5, atol=1e-4)
     assert np.all(J[0, :, :3] == 0.0)
 
@@ -70,7 +69,7 @@ def test_kernel_matches_numpy_twin_and_its_gradient_matches_the_energy():
     fp = _project(pts, d, T) + rng.normal(0.0, 3.0, (200, 2))
     T_eval = se3_exp(np.array([0.01, 0.0, 0.02, -0.01, 0.01, 0.0])) @ T
     out = flowinit_accumulate(pts, d, fp, K, T_eval, 2.0, 3.0)
-    ref = flowinit_accumulate_ref(pts, d, fp, K, T_eval, 2.0, 3.0)
+    ref = fi_ref.flowinit_accumulate(pts, d, fp, K, T_eval, 2.0, 3.0)
     np.testing.assert_allclose(out[0], ref[0], rtol=1e-10, atol=1e-8)
     np.testing.assert_allclose(out[1], ref[1], rtol=1e-10, atol=1e-8)
     assert out[2] == pytest.approx(ref[2], rel=1e-12)

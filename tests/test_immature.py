@@ -9,6 +9,7 @@ import pytest
 from flownorm_vo.frontend import immature as im
 from flownorm_vo.frontend import immature_reference as ref
 from flownorm_vo.frontend import pattern as pat
+from flownorm_vo.frontend import pattern_reference
 from flownorm_vo.frontend.immature import ImmaturePoints, TraceStatus
 from flownorm_vo.kernels.image import level_image
 
@@ -80,7 +81,7 @@ def test_pattern_and_weights_match_twin_and_formula(host: np.ndarray) -> None:
     u = rng.integers(0, W, 200).astype(np.float32)
     v = rng.integers(0, H, 200).astype(np.float32)
     got = pat.host_pattern(host, img3[..., 1], img3[..., 2], u, v, pat.PATTERN, 50.0**2)
-    want = ref.host_pattern(host, img3[..., 1], img3[..., 2], u, v)
+    want = pattern_reference.host_pattern(host, img3[..., 1], img3[..., 2], u, v)
     np.testing.assert_array_equal(got[3], want[3])
     ok = got[3]
     assert 0 < ok.sum() < 200  # some points near the border are invalid

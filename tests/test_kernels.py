@@ -7,10 +7,13 @@ import pytest
 
 from flownorm_vo.geometry.lie import se3_exp
 from flownorm_vo.kernels import coarse_depth as kdepth
+from flownorm_vo.kernels import coarse_depth_reference as kdepth_ref
 from flownorm_vo.kernels import flownorm as kfn
+from flownorm_vo.kernels import flownorm_reference as fn_ref
 from flownorm_vo.kernels import image as kimage
+from flownorm_vo.kernels import image_reference as kimage_ref
 from flownorm_vo.kernels import photometric as ph
-from flownorm_vo.kernels import reference as ref
+from flownorm_vo.kernels import photometric_reference as ph_ref
 
 CAM = np.array([200.0, 210.0, 79.5, 59.5])  # 160×120 level
 
@@ -42,7 +45,7 @@ def test_bilinear_matches_twin_and_is_exact_on_linear_images() -> None:
     xs = rng.uniform(-2, 42, 500)
     ys = rng.uniform(-2, 32, 500)
     a = kimage.sample_bilinear3(img3, xs, ys)
-    b = ref.sample_bilinear3(img3, xs, ys)
+    b = kimage_ref.sample_bilinear3(img3, xs, ys)
     np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
     np.testing.assert_allclose(a[~np.isnan(a)], b[~np.isnan(b)], rtol=1e-12, atol=1e-9)
     assert np.isnan(a).any() and (~np.isnan(a)).any()
@@ -68,7 +71,7 @@ def test_warp_residuals_matches_twin() -> None:
         buf_a = np.zeros((len(pts), ph.NBUF))
         buf_b = np.zeros((len(pts), ph.NBUF))
         sa = ph.warp_residuals(pts, img3, CAM, T, aff, 20.0, 9.0, flow_stats, buf_a)
-        sb = ref.warp_residuals(pts, img3, CAM, T, aff, 20.0, 9.0, flow_stats, buf_b)
+        sb = ph_ref.warp_residuals(pts, img3, CAM, T, aff, 20.0, 9.0, flow_stats, buf_b)
         np.testing.assert_allclose(sa, sb, rtol=1e-10, atol=1e-10)
         state = buf_a[:, ph.B_STATE]
         np.testing.assert_array_equal(state, buf_b[:, ph.B_STATE])
@@ -95,7 +98,7 @@ def test_jacobian_matches_central_differences_through_the_sampler() -> None:
     pts = pts[keep]
     _, buf = residuals_at(pts, img3, T, aff)
     assert len(pts) > 40
-    J = ref.residual_jacobians(pts, buf, CAM, aff)
+    J = ph_ref.residual_jacobians(pts, buf, CAM, aff)
     # Steps move points by about half a pixel, so the finite difference averages the
     # piecewise-linear bilinear surface the way the interpolated central-difference gradient does.
     steps = [3e-3, 3e-3, 6e-3, 3e-3, 3e-3, 3e-3, 1e-4, 1e-3]
@@ -125,11 +128,11 @@ def test_accumulation_matches_dense_normal_equations() -> None:
     s = rng.uniform(0, 1, len(pts))
     H, g = ph.accumulate_normal_equations(pts, buf, s, CAM, aff)
     act = buf[:, ph.B_STATE] == ph.STATE_ACTIVE
-    J = ref.residual_jacobians(pts, buf, CAM, aff)[act]
+    J = ph_ref.residual_jacobians(pts, buf, CAM, aff)[act]
     W = np.diag(s[act] * buf[act, ph.B_HW])
     np.testing.assert_allclose(H, J.T @ W @ J, rtol=1e-10, atol=1e-6)
     np.testing.assert_allclose(g, J.T @ W @ buf[act, ph.B_R], rtol=1e-10, atol=1e-6)
-    H2, g2 = ref.accumulate_normal_equations(pts, buf, s, CAM, aff)
+    H2, g2 = ph_ref.accumulate_normal_equations(pts, buf, s, CAM, aff)
     np.testing.assert_allclose(H, H2, rtol=1e-10, atol=1e-6)
     np.testing.assert_allclose(g, g2, rtol=1e-10, atol=1e-6)
     assert (buf[:, ph.B_HW] < 1).any() and (~act).any()  # Huber and saturation exercised
@@ -144,11 +147,12 @@ def test_energy_and_flownorm_buffer_kernels_match_twins() -> None:
     flow_uv = np.ascontiguousarray(buf[:, [ph.B_KU, ph.B_KV]] + rng.normal(0, 6, (300, 2)))
     for literal in (False, True):
         a = ph.flownorm_factors_from_buffer(buf, flow_uv, 1.0, literal)
-        b = ref.flownorm_factors_from_buffer(buf, flow_uv, 1.0, literal)
+        b = ph_ref.flownorm_factors_from_buffer(buf, flow_uv, 1.0, literal)
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     assert (a > 1).any() and (ph.flownorm_factors_from_buffer(buf, flow_uv, 1.0, False) < 1).any()
     s = rng.uniform(0, 1, 300)
-    np.testing.assert_allclose(ph.weighted_energy(buf, s), ref.weighted_energy(buf, s), rtol=1e-12)
+    np.testing.assert_allclose(ph.weighted_energy(buf, s), ph_ref.weighted_energy(buf, s),
+                               rtol=1e-12)
 
 
 def test_flownorm_factors_kernel_matches_twin() -> None:
@@ -158,7 +162,7 @@ def test_flownorm_factors_kernel_matches_twin() -> None:
     args[0][:20] = 0.0  # x = 0 cases
     for sigma in (0.5, 3.0):
         a = kfn.flownorm_factors(*args, sigma)
-        b = ref.flownorm_factors(*args, sigma)
+        b = fn_ref.flownorm_factors(*args, sigma)
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
 
@@ -178,7 +182,8 @@ def test_lm_level_matches_twin(flow_mode: int) -> None:
     opt = np.array([True, True])
     T0 = se3_exp(np.array([0.01, -0.01, 0.0, 0.0, 0.01, 0.0])) @ T_true
     out_a = ph.lm_level(pts, img3, CAM, T0, np.zeros(2), params, scales, opt, flow_uv, flow_mode)
-    out_b = ref.lm_level(pts, img3, CAM, T0, np.zeros(2), params, scales, opt, flow_uv, flow_mode)
+    out_b = ph_ref.lm_level(pts, img3, CAM, T0, np.zeros(2), params, scales, opt, flow_uv,
+                            flow_mode)
     np.testing.assert_allclose(out_a[0], out_b[0], atol=1e-9)
     np.testing.assert_allclose(out_a[1], out_b[1], atol=1e-7)
     np.testing.assert_allclose(out_a[2], out_b[2], rtol=1e-8, atol=1e-8)
@@ -196,18 +201,18 @@ def test_coarse_depth_kernels_match_twins() -> None:
     idepth[:3] = np.nan
     weight = rng.uniform(0.0, 2.0, n)
     a = kdepth.splat_idepth(u, v, idepth, weight, w, h)
-    b = ref.splat_idepth(u, v, idepth, weight, w, h)
+    b = kdepth_ref.splat_idepth(u, v, idepth, weight, w, h)
     for x, y in zip(a, b):
         np.testing.assert_allclose(x, y, rtol=1e-12)
     for diagonal in (True, False):
         da = kdepth.dilate_idepth(a[0], a[1], diagonal)
-        db = ref.dilate_idepth(a[0], a[1], diagonal)
+        db = kdepth_ref.dilate_idepth(a[0], a[1], diagonal)
         for x, y in zip(da, db):
             np.testing.assert_allclose(x, y, rtol=1e-12)
         assert (da[1] > 0).sum() > (a[1] > 0).sum()
-    np.testing.assert_allclose(kdepth.sum2x2(a[1]), ref.sum2x2(a[1]), rtol=1e-12)
+    np.testing.assert_allclose(kdepth.sum2x2(a[1]), kdepth_ref.sum2x2(a[1]), rtol=1e-12)
     image = rng.uniform(0, 255, (h, w)).astype(np.float32)
     pa = kdepth.extract_points(da[0], da[1], image, 2)
-    pb = ref.extract_points(da[0], da[1], image, 2)
+    pb = kdepth_ref.extract_points(da[0], da[1], image, 2)
     np.testing.assert_allclose(pa, pb, rtol=1e-12)
     assert len(pa) > 50

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_backend import K, make_window
 
-from flownorm_vo.backend import reference as ref
+from flownorm_vo.backend import optimizer_reference as opt_ref
 from flownorm_vo.backend.linearize import NF, PAIR_IN
 from flownorm_vo.backend.marginalize import (
     PriorTerm,
@@ -88,7 +88,7 @@ def _reference_and_reduced(kfs: list, ba: WindowBA, victims: list[int], weight: 
     (ii) the remaining residuals + the prior ``ba.prior``; and (iii) the remaining
     residuals alone."""
     prob = _full_problem(kfs, ba)
-    _, _, J, Wt, r = ref.dense_system_reference(prob, HUBER)
+    _, _, J, Wt, r = opt_ref.dense_system(prob, HUBER)
     pairs = np.argwhere(linearize(prob, HUBER).state == PAIR_IN)  # same order as the rows
     p_of = np.repeat(pairs[:, 0], 8)
     t_of = np.repeat(pairs[:, 1], 8)
@@ -190,7 +190,7 @@ def test_gauge_null_space_matches_finite_differences() -> None:
     assert np.linalg.matrix_rank(N) == 7
     # the data Hessian of the window is flat along it (idepths follow the scale)
     prob = _full_problem(kfs, _ba(kfs))
-    H, *_ = ref.dense_system_reference(prob, HUBER)
+    H, *_ = opt_ref.dense_system(prob, HUBER)
     nf = NF * prob.n_frames
     Nfull = np.zeros((H.shape[0], 7))
     Nfull[:nf] = N
@@ -291,7 +291,7 @@ def test_nullspace_gauge_solve_solves_the_full_system_with_prior() -> None:
     term = PriorTerm.for_window(ba.prior, [kf.frame_index for kf in window])
     lin = linearize(prob, HUBER)
     x_F, x_d = solve_step(prob, lin, 0.0, AFF_W, marg_prior=term, gauge="nullspace")
-    Hd, bd, *_ = ref.dense_system_reference(prob, HUBER)
+    Hd, bd, *_ = opt_ref.dense_system(prob, HUBER)
     nf = NF * prob.n_frames
     Hf, bf, _ = frame_system(prob, lin, AFF_W)  # data + affine priors on the frame block
     A = Hd.copy()

@@ -7,7 +7,7 @@ import pytest
 
 from flownorm_vo.frontend.pyramid import Pyramid, level_intrinsics, pyramid_level_count
 from flownorm_vo.kernels import image as kimage
-from flownorm_vo.kernels import reference as ref
+from flownorm_vo.kernels import image_reference as kimage_ref
 
 K = np.array([[400.0, 0.0, 319.5], [0.0, 390.0, 239.5], [0.0, 0.0, 1.0]])
 
@@ -45,12 +45,12 @@ def test_downsample_and_gradients_match_twins() -> None:
     rng = np.random.default_rng(1)
     img = rng.uniform(0, 255, (61, 80)).astype(np.float32)
     a = kimage.downsample_mean2x2(img)
-    b = ref.downsample_mean2x2(img)
+    b = kimage_ref.downsample_mean2x2(img)
     assert a.shape == (30, 40)
     np.testing.assert_allclose(a, b, rtol=1e-6)
     np.testing.assert_allclose(a[3, 5], img[6:8, 10:12].mean(), rtol=1e-6)
     i3a, g2a = kimage.level_image(img)
-    i3b, g2b = ref.level_image(img)
+    i3b, g2b = kimage_ref.level_image(img)
     np.testing.assert_allclose(i3a, i3b, rtol=1e-6, atol=1e-4)
     np.testing.assert_allclose(g2a, g2b, rtol=1e-5, atol=1e-3)
     # central differences as DSO: dx = (I[x+1] − I[x−1])/2, border zero

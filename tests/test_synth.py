@@ -19,12 +19,12 @@ from flownorm_vo.synth import (
     flow_from_depth,
     load_preset,
     make_pair,
+    raycast_reference,
     render_sequence,
     render_view,
     warp_by_flow,
 )
 from flownorm_vo.synth.motion import angular_speed, check_clearance, linear_speed
-from flownorm_vo.synth.raycast import render_reference
 from flownorm_vo.synth.sensor import (
     apply_camera,
     inverse_response,
@@ -84,7 +84,7 @@ def test_kernel_matches_numpy_reference(lib):
         T = _look(rng.uniform(scene.camera_min, scene.camera_max), rng.uniform(-np.pi, np.pi))
         img, depth, qid = render_view(scene, T, K, 96, 72, return_ids=True)
         o, u, v, n = scene.to_camera(T)
-        img_r, depth_r, qid_r = render_reference(o, u, v, n, scene.texel_m, scene.texture,
+        img_r, depth_r, qid_r = raycast_reference.render(o, u, v, n, scene.texel_m, scene.texture,
                                                  scene.gain, scene.bias, K, 96, 72, levels)
         same = qid == qid_r
         assert same.mean() > 0.998, i

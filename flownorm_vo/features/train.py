@@ -116,7 +116,7 @@ class FeatureTrainConfig:
 
 def central_gradients(f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """d/dx, d/dy of (B, C, H, W) maps by central differences, zero on the border
-    (the twin of ``kernels.reference.level_image`` per channel)."""
+    (the twin of ``kernels.image_reference.level_image`` per channel)."""
     gx = torch.zeros_like(f)
     gy = torch.zeros_like(f)
     gx[..., 1:-1, 1:-1] = 0.5 * (f[..., 1:-1, 2:] - f[..., 1:-1, :-2])
@@ -366,7 +366,7 @@ def eval_points(valid: np.ndarray, flow: np.ndarray, n: int, rng: np.random.Gene
     ok = (valid > 0) & (xs >= border) & (xs < w - border) & (ys >= border) & (ys < h - border) \
         & (tx >= border) & (tx < w - border) & (ty >= border) & (ty < h - border)
     if grad_quantile > 0 and image is not None and ok.any():
-        from flownorm_vo.kernels.reference import level_image
+        from flownorm_vo.kernels.image_reference import level_image
 
         g2 = level_image(np.asarray(image, dtype=np.float32))[1]
         ok &= g2 >= np.quantile(g2[ok], grad_quantile)

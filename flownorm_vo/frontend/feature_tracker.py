@@ -23,7 +23,7 @@ from flownorm_vo.frontend.tracker import CoarseTracker, FlowPositions, TrackerCo
 from flownorm_vo.kernels import featuremetric as kfm
 from flownorm_vo.kernels import featuremetric_reference as kfm_ref
 from flownorm_vo.kernels import photometric as ph
-from flownorm_vo.kernels import reference as kref
+from flownorm_vo.kernels import photometric_reference as ph_ref
 
 
 class FeatureTracker(CoarseTracker):
@@ -33,7 +33,7 @@ class FeatureTracker(CoarseTracker):
         """``impl="numpy"`` runs the reference twins (benchmarks/tests only)."""
         super().__init__(config, impl)
         self._fm_lm = kfm.lm_level if impl == "numba" else kfm_ref.lm_level
-        self._ph_warp = ph.warp_residuals if impl == "numba" else kref.warp_residuals
+        self._ph_warp = ph.warp_residuals if impl == "numba" else ph_ref.warp_residuals
         self.host_features: list[np.ndarray] = []
 
     def set_reference(  # type: ignore[override]

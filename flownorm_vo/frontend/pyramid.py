@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from flownorm_vo.kernels import image as kimage
-from flownorm_vo.kernels import reference as kref
+from flownorm_vo.kernels import image_reference as kimage_ref
 
 MAX_PYRAMID_LEVELS = 6  # DSO's PYR_LEVELS
 
@@ -73,8 +73,8 @@ class Pyramid:
             n_levels = max_levels
         if not 1 <= n_levels <= max_levels:
             raise ValueError(f"n_levels must be in 1..{max_levels} for {w}×{h}, got {n_levels}")
-        down = kimage.downsample_mean2x2 if impl == "numba" else kref.downsample_mean2x2
-        make = kimage.level_image if impl == "numba" else kref.level_image
+        down = kimage.downsample_mean2x2 if impl == "numba" else kimage_ref.downsample_mean2x2
+        make = kimage.level_image if impl == "numba" else kimage_ref.level_image
         self.width = w
         self.height = h
         self.n_levels = n_levels

@@ -22,8 +22,9 @@ import numpy as np
 from flownorm_vo.errors import ConfigError
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.kernels import coarse_depth as kdepth
+from flownorm_vo.kernels import coarse_depth_reference as kdepth_ref
 from flownorm_vo.kernels import photometric as ph
-from flownorm_vo.kernels import reference as kref
+from flownorm_vo.kernels import photometric_reference as ph_ref
 
 
 class FlowPositions(Protocol):
@@ -170,7 +171,7 @@ class CoarseTracker:
             raise ValueError(f"impl must be 'numba' or 'numpy', got {impl!r}")
         self.config = config or TrackerConfig()
         self.impl = impl
-        self._lm = ph.lm_level if impl == "numba" else kref.lm_level
+        self._lm = ph.lm_level if impl == "numba" else ph_ref.lm_level
         self.host: Pyramid | None = None
         self.points: list[np.ndarray] = []
         # FLOW_NORM; FLOW_LITERAL (the paper's printed cases) for tests and benchmarks only
@@ -199,7 +200,7 @@ class CoarseTracker:
                   else np.ascontiguousarray(weight, dtype=np.float64).ravel())
         if not (u.shape == v.shape == idepth.shape == weight.shape):
             raise ValueError("u, v, idepth and weight must have the same length")
-        mod = kdepth if self.impl == "numba" else kref
+        mod = kdepth if self.impl == "numba" else kdepth_ref
         sum_id, sum_w = mod.splat_idepth(u, v, idepth, weight, host.width, host.height)
         self.points = []
         for lvl in range(host.n_levels):

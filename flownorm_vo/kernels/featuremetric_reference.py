@@ -13,8 +13,10 @@ import numpy as np
 
 from flownorm_vo.geometry.lie import se3_exp
 from flownorm_vo.kernels import featuremetric as fm
+from flownorm_vo.kernels import flownorm_reference as fn_ref
+from flownorm_vo.kernels import image_reference as kimage_ref
 from flownorm_vo.kernels import photometric as ph
-from flownorm_vo.kernels import reference as kref
+from flownorm_vo.kernels import photometric_reference as ph_ref
 
 
 def feature_level(feat: np.ndarray) -> np.ndarray:
@@ -31,7 +33,7 @@ def sample_features(fimg: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndar
     """Twin of :func:`flownorm_vo.kernels.featuremetric.sample_features`: (N, C, 3)."""
     h, w, c, _ = fimg.shape
     flat = fimg.reshape(h, w, 3 * c)
-    out = kref.sample_bilinear(flat, xs, ys)
+    out = kimage_ref.sample_bilinear(flat, xs, ys)
     return out.reshape(len(xs), c, 3)
 
 
@@ -137,7 +139,7 @@ def flownorm_factors_from_buffer(points: np.ndarray, host_feat: np.ndarray, fimg
     ku, kv, _, _, _ = project(points[act], cam, T)
     _, r, smp = residuals(points[act], host_feat[act], fimg, cam, T)
     x_desc = -np.stack([(r * smp[..., 1]).sum(1), (r * smp[..., 2]).sum(1)], axis=1)
-    s[act] = kref.flownorm_factors(np.ones(len(ku)), -x_desc[:, 0], -x_desc[:, 1], ku, kv,
+    s[act] = fn_ref.flownorm_factors(np.ones(len(ku)), -x_desc[:, 0], -x_desc[:, 1], ku, kv,
                                    flow_uv[act, 0], flow_uv[act, 1], sigma, literal)
     return s
 
@@ -179,7 +181,7 @@ def lm_level(points: np.ndarray, host_feat: np.ndarray, fimg: np.ndarray, cam: n
         iterations += 1
         H8 = np.zeros((8, 8))
         H8[:6, :6] = H
-        inc, inc_scaled = kref.lm_step(H8, np.concatenate([g, [0.0, 0.0]]), lam, s8, fixed,
+        inc, inc_scaled = ph_ref.lm_step(H8, np.concatenate([g, [0.0, 0.0]]), lam, s8, fixed,
                                        lam_lim)
         T_new = se3_exp(np.ascontiguousarray(inc_scaled[:6])) @ T
         stats_new = warp_residuals(points, host_feat, fimg, cam, T_new, cut, huber, buf_new)

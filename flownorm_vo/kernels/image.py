@@ -2,7 +2,7 @@
 
 All kernels are ``@njit(cache=True, nogil=True, error_model="numpy")`` (division by zero gives
 inf/NaN as in numpy instead of raising; never fastmath) over C-contiguous float32 images; the
-numpy twins live in :mod:`flownorm_vo.kernels.reference`.
+numpy twins live in :mod:`flownorm_vo.kernels.image_reference`.
 
 Convention:
     DSO's pixel convention: pixel (x, y) is the point sample at integer coordinate (x, y); images

@@ -1,9 +1,8 @@
-"""Numpy reference twins of the numba kernels (readable, vectorised, slow).
+"""Numpy twins of :mod:`flownorm_vo.kernels.photometric` (readable, vectorised, slow).
 
-Each function mirrors the kernel of the same name in :mod:`flownorm_vo.kernels.image`,
-:mod:`~flownorm_vo.kernels.flownorm`, :mod:`~flownorm_vo.kernels.photometric` or
-:mod:`~flownorm_vo.kernels.coarse_depth` and is compared against it in the tests; the tracker
-can run on them (``impl="numpy"``) for the speed comparison of ``scripts/bench_tracker.py``.
+Each function mirrors the kernel of the same name and is compared against it in the tests;
+the tracker runs on them with ``impl="numpy"`` (the speed comparison of
+``scripts/bench_tracker.py``).
 """
 
 from __future__ import annotations
@@ -14,95 +13,8 @@ import numpy as np
 
 from flownorm_vo.geometry.lie import se3_exp
 from flownorm_vo.kernels import photometric as ph
-
-# ---------------------------------------------------------------------------------- image
-
-
-def downsample_mean2x2(img: np.ndarray) -> np.ndarray:
-    """Twin of :func:`flownorm_vo.kernels.image.downsample_mean2x2`."""
-    h, w = img.shape[0] // 2, img.shape[1] // 2
-    a = img[: 2 * h, : 2 * w].astype(np.float32)
-    acc = a[0::2, 0::2] + a[0::2, 1::2] + a[1::2, 0::2] + a[1::2, 1::2]
-    return (np.float32(0.25) * acc).astype(np.float32)
-
-
-def level_image(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Twin of :func:`flownorm_vo.kernels.image.level_image`."""
-    h, w = img.shape
-    img = img.astype(np.float32)
-    img3 = np.zeros((h, w, 3), np.float32)
-    img3[..., 0] = img
-    img3[1:-1, 1:-1, 1] = np.float32(0.5) * (img[1:-1, 2:] - img[1:-1, :-2])
-    img3[1:-1, 1:-1, 2] = np.float32(0.5) * (img[2:, 1:-1] - img[:-2, 1:-1])
-    grad_sq = img3[..., 1] * img3[..., 1] + img3[..., 2] * img3[..., 2]
-    return img3, grad_sq.astype(np.float32)
-
-
-def sample_bilinear(img: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Bilinear samples (N, K) float64 of an (H, W, K) array; NaN outside
-    ``[0, W−1) × [0, H−1)`` (the kernels' inside test)."""
-    h, w = img.shape[:2]
-    ok = (xs >= 0) & (ys >= 0) & (xs < w - 1) & (ys < h - 1)
-    x = np.where(ok, xs, 0.0)
-    y = np.where(ok, ys, 0.0)
-    ix = np.floor(x).astype(np.int64)
-    iy = np.floor(y).astype(np.int64)
-    fx = (x - ix)[:, None]
-    fy = (y - iy)[:, None]
-    im = img.astype(np.float64)
-    out = (
-        (1 - fx) * (1 - fy) * im[iy, ix]
-        + fx * (1 - fy) * im[iy, ix + 1]
-        + (1 - fx) * fy * im[iy + 1, ix]
-        + fx * fy * im[iy + 1, ix + 1]
-    )
-    out[~ok] = np.nan
-    return out
-
-
-def sample_bilinear3(img3: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Twin of :func:`flownorm_vo.kernels.image.sample_bilinear3`."""
-    return sample_bilinear(img3, xs, ys)
-
-
-# ------------------------------------------------------------------------------- flownorm
-
-
-def flownorm_factors(
-    e: np.ndarray,
-    gx: np.ndarray,
-    gy: np.ndarray,
-    pu: np.ndarray,
-    pv: np.ndarray,
-    fu: np.ndarray,
-    fv: np.ndarray,
-    sigma: float,
-    literal: bool = False,
-) -> np.ndarray:
-    """Twin of :func:`flownorm_vo.kernels.flownorm.flownorm_factors` (and of the literal variant,
-    TEST/BENCHMARK ONLY, with ``literal=True``)."""
-    vx = fu - pu
-    vy = fv - pv
-    r = np.hypot(vx, vy)
-    xx = -e * gx
-    xy = -e * gy
-    xn = np.hypot(xx, xy)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cos_t = (vx * xx + vy * xy) / (r * xn)
-        cos_t0 = np.sqrt(np.maximum(r * r - sigma * sigma, 0.0)) / r
-        ratio = (cos_t + 1.0) / (cos_t0 + 1.0)
-    s = np.ones_like(e, dtype=np.float64)
-    consider = (r > 2.0 * sigma) & (xn != 0.0)
-    if literal:
-        down = consider & (cos_t > cos_t0)
-        s[down] = ratio[down]
-    else:
-        down = consider & (cos_t < cos_t0)
-        s[down] = np.maximum(ratio[down], 0.0)
-    return s
-
-
-# ---------------------------------------------------------------------------- photometric
+from flownorm_vo.kernels.flownorm_reference import flownorm_factors
+from flownorm_vo.kernels.image_reference import sample_bilinear3
 
 
 def _camera_pieces(cam: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -320,65 +232,3 @@ def lm_level(
             break
     rmse = math.sqrt(e_old / n_old) if n_old > 0 else math.nan
     return T, affine, stats, np.array([iterations, accepted, repeat, rmse], float)
-
-
-# --------------------------------------------------------------------------- coarse depth
-
-
-def splat_idepth(
-    u: np.ndarray, v: np.ndarray, idepth: np.ndarray, weight: np.ndarray, w: int, h: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Twin of :func:`flownorm_vo.kernels.coarse_depth.splat_idepth`."""
-    ok = np.isfinite(idepth) & (idepth > 0) & (weight > 0) & np.isfinite(u) & np.isfinite(v)
-    x = np.floor(np.where(ok, u, -10) + 0.5).astype(np.int64)
-    y = np.floor(np.where(ok, v, -10) + 0.5).astype(np.int64)
-    ok &= (x >= 0) & (y >= 0) & (x < w) & (y < h)
-    sum_id = np.zeros((h, w))
-    sum_w = np.zeros((h, w))
-    np.add.at(sum_id, (y[ok], x[ok]), weight[ok] * idepth[ok])
-    np.add.at(sum_w, (y[ok], x[ok]), weight[ok])
-    return sum_id, sum_w
-
-
-def sum2x2(a: np.ndarray) -> np.ndarray:
-    """Twin of :func:`flownorm_vo.kernels.coarse_depth.sum2x2`."""
-    h, w = a.shape[0] // 2, a.shape[1] // 2
-    b = a[: 2 * h, : 2 * w]
-    return b[0::2, 0::2] + b[0::2, 1::2] + b[1::2, 0::2] + b[1::2, 1::2]
-
-
-def dilate_idepth(
-    sum_id: np.ndarray, sum_w: np.ndarray, diagonal: bool
-) -> tuple[np.ndarray, np.ndarray]:
-    """Twin of :func:`flownorm_vo.kernels.coarse_depth.dilate_idepth`."""
-    h, w = sum_id.shape
-    offs = ((1, 1), (-1, -1), (1, -1), (-1, 1)) if diagonal else ((0, 1), (0, -1), (1, 0), (-1, 0))
-    filled = sum_w > 0
-    acc_id = np.zeros((h - 6, w - 6))
-    acc_w = np.zeros((h - 6, w - 6))
-    for dy, dx in offs:
-        sl = (slice(3 + dy, h - 3 + dy), slice(3 + dx, w - 3 + dx))
-        m = filled[sl]
-        acc_id += np.where(m, sum_id[sl], 0.0)
-        acc_w += np.where(m, sum_w[sl], 0.0)
-    out_id, out_w = sum_id.copy(), sum_w.copy()
-    inner = (slice(3, h - 3), slice(3, w - 3))
-    empty = ~filled[inner]
-    out_id[inner] = np.where(empty, acc_id, sum_id[inner])
-    out_w[inner] = np.where(empty, acc_w, sum_w[inner])
-    return out_id, out_w
-
-
-def extract_points(
-    sum_id: np.ndarray, sum_w: np.ndarray, image: np.ndarray, margin: int
-) -> np.ndarray:
-    """Twin of :func:`flownorm_vo.kernels.coarse_depth.extract_points`."""
-    h, w = sum_id.shape
-    mask = np.zeros((h, w), bool)
-    mask[margin : h - margin, margin : w - margin] = True
-    mask &= (sum_w > 0) & (sum_id > 0)
-    y, x = np.nonzero(mask)
-    return np.stack(
-        [x.astype(float), y.astype(float), sum_id[y, x] / sum_w[y, x], image[y, x].astype(float)],
-        axis=1,
-    )
