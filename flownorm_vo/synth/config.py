@@ -46,14 +46,42 @@ class SceneSpec:
 
 
 @dataclass
+class SegmentSpec:
+    """One stretch of a scripted trajectory (``synth/scripted.py``).
+
+    speed_mps along the waypoint path and the turn rates hold for ``duration`` seconds after a
+    smoothstep ramp from the previous segment's values; ``look_at`` [x, y, z] (world m)
+    replaces the rates by the constant ones that face that point at the segment's end.
+    """
+
+    duration: float = 1.0
+    speed_mps: float = 0.5
+    yaw_rate_dps: float = 0.0
+    pitch_rate_dps: float = 0.0
+    look_at: list[float] = field(default_factory=list)
+
+
+@dataclass
 class TrajectorySpec:
-    """Camera motion: kind ∈ {handheld, fast_rotation, loop}."""
+    """Camera motion: kind ∈ {handheld, fast_rotation, loop, scripted}.
+
+    handheld/fast_rotation/loop are random sinusoids (speed_mps, angular_speed_dps,
+    loop_laps); scripted follows ``waypoints`` (world m, room centred at the origin, y down)
+    with the speed and turn-rate profile of ``segments``, starting at start_yaw_deg /
+    start_pitch_deg, ramps of ramp_s seconds between segments.
+    """
 
     kind: str = "handheld"
     speed_mps: float = 0.7
     angular_speed_dps: float = 35.0
     clearance_m: float = 0.5
     loop_laps: int = 1
+    waypoints: list[list[float]] = field(default_factory=list)
+    closed: bool = False
+    start_yaw_deg: float = 0.0
+    start_pitch_deg: float = 0.0
+    ramp_s: float = 0.5
+    segments: list[SegmentSpec] = field(default_factory=list)
 
 
 @dataclass
@@ -114,7 +142,7 @@ class SynthConfig:
 
 
 _CHOICES = {
-    ("trajectory", "kind"): ("handheld", "fast_rotation", "loop"),
+    ("trajectory", "kind"): ("handheld", "fast_rotation", "loop", "scripted"),
     ("photometric", "response"): ("linear", "gamma", "filmic"),
     ("output", "depth_dtype"): ("float16", "float32"),
 }
@@ -146,6 +174,13 @@ def _convert(value, typ, key: str, src: str):
         (inner,) = typing.get_args(typ)
         if not isinstance(value, list):
             raise ConfigError(f"{src}: key '{key}' must be a list, got {value!r}")
+        if dataclasses.is_dataclass(inner):
+            items = []
+            for i, v in enumerate(value):
+                item = inner()
+                _apply(item, v, src, f"{key}[{i}].")
+                items.append(item)
+            return items
         return [_convert(v, inner, f"{key}[{i}]", src) for i, v in enumerate(value)]
     return _check_scalar(value, typ, key, src)
 
@@ -185,6 +220,21 @@ def validate(cfg: SynthConfig, src: str = "<config>") -> SynthConfig:
         (cfg.trajectory.clearance_m > 0, "trajectory.clearance_m must be > 0"),
         (all(len(p) == 2 for p in cfg.output.flow_pairs), "output.flow_pairs entries are [i, j]"),
     ]
+    tr = cfg.trajectory
+    checks += [
+        (all(len(w) == 3 for w in tr.waypoints), "trajectory.waypoints entries are [x, y, z]"),
+        (tr.ramp_s >= 0, "trajectory.ramp_s must be ≥ 0"),
+        (tr.kind != "scripted" or len(tr.waypoints) >= 2,
+         "trajectory kind 'scripted' needs ≥ 2 trajectory.waypoints"),
+        (tr.kind != "scripted" or len(tr.segments) >= 1,
+         "trajectory kind 'scripted' needs trajectory.segments"),
+    ]
+    for i, seg in enumerate(tr.segments):
+        checks += [
+            (seg.duration > 0, f"trajectory.segments[{i}].duration must be > 0"),
+            (seg.speed_mps >= 0, f"trajectory.segments[{i}].speed_mps must be ≥ 0"),
+            (len(seg.look_at) in (0, 3), f"trajectory.segments[{i}].look_at is [x, y, z]"),
+        ]
     for ok, msg in checks:
         if not ok:
             raise ConfigError(f"{src}: {msg}")

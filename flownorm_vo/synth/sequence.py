@@ -19,10 +19,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from flownorm_vo.errors import ConfigError
 from flownorm_vo.synth.config import SynthConfig
 from flownorm_vo.synth.flow import flow_from_depth
 from flownorm_vo.synth.motion import Motion, check_clearance, make_motion
 from flownorm_vo.synth.scene import Scene, build_room_scene, render_view
+from flownorm_vo.synth.scripted import ScriptedMotion, make_scripted_motion
 from flownorm_vo.synth.sensor import (
     apply_camera,
     exposure_schedule,
@@ -76,13 +78,30 @@ class SequenceSetup:
     """Scene, motion and per-frame schedule of a sequence (everything but the pixels)."""
 
     scene: Scene
-    motion: Motion
+    motion: Motion | ScriptedMotion
     K: np.ndarray
     timestamps: np.ndarray
     T_world_cam: np.ndarray
     exposures_ms: np.ndarray
     min_clearance_m: float
     seed: int
+
+
+def _random_motion(config: SynthConfig, scene: Scene, duration: float, dense: np.ndarray,
+                   rng: np.random.Generator, max_tries: int) -> Motion:
+    """The first random sinusoid trajectory that keeps clear of the surfaces at ``dense``."""
+    tr = config.trajectory
+    last_err: Exception | None = None
+    for _ in range(max_tries):
+        motion = make_motion(tr.kind, scene, duration, rng, tr.speed_mps,
+                             tr.angular_speed_dps, tr.loop_laps)
+        try:
+            check_clearance(scene, motion.T_world_cam(dense), tr.clearance_m)
+        except ValueError as exc:
+            last_err = exc
+            continue
+        return motion
+    raise RuntimeError(f"no valid trajectory in {max_tries} tries: {last_err}")
 
 
 def setup_sequence(config: SynthConfig, frames: int | None = None, seed: int | None = None,
@@ -101,20 +120,18 @@ def setup_sequence(config: SynthConfig, frames: int | None = None, seed: int | N
     times_rel = np.arange(n, dtype=np.float64) / config.fps
     duration = max((n - 1) / config.fps, 1.0 / config.fps)
     tr = config.trajectory
-    traj_rng = np.random.default_rng(traj_ss)
-    last_err: Exception | None = None
-    for _ in range(max_tries):
-        motion = make_motion(tr.kind, scene, duration, traj_rng, tr.speed_mps,
-                             tr.angular_speed_dps, tr.loop_laps)
-        dense = np.linspace(0.0, duration, max(4 * n, 50))
+    dense = np.linspace(0.0, duration, max(4 * n, 50))
+    if tr.kind == "scripted":  # deterministic: a clearance failure is the script's fault
+        motion: Motion | ScriptedMotion = make_scripted_motion(
+            tr, duration, f"synth preset '{config.name}'")
         try:
             check_clearance(scene, motion.T_world_cam(dense), tr.clearance_m)
         except ValueError as exc:
-            last_err = exc
-            continue
-        break
+            raise ConfigError(f"synth preset '{config.name}': the scripted trajectory: {exc} "
+                              "(move trajectory.waypoints or change scene.room_size)") from exc
     else:
-        raise RuntimeError(f"no valid trajectory in {max_tries} tries: {last_err}")
+        motion = _random_motion(config, scene, duration, dense,
+                                np.random.default_rng(traj_ss), max_tries)
     T = motion.T_world_cam(times_rel)
     dmin = check_clearance(scene, T, tr.clearance_m)
     exposures = exposure_schedule(times_rel, config.photometric, np.random.default_rng(exp_ss))
