@@ -12,7 +12,9 @@ from scipy.spatial.transform import Rotation
 from flownorm_vo.evaluation.metrics import (
     alignment_error,
     ate,
+    make_length_segment_gt,
     make_segment_gt,
+    score_trajectory,
     rpe,
     trajectory_length,
     umeyama,
@@ -294,3 +296,34 @@ def test_alignment_error_failures_are_inf() -> None:
     late = full.subset(np.arange(n))
     late.timestamps = late.timestamps + 1000.0
     assert all_inf(alignment_error(late, sync))
+
+
+def test_scale_drift_uses_segments_of_a_fifth_of_the_path_and_sees_a_collapse() -> None:
+    # a slow start: the first 40 % of the frames cover 5 % of the path
+    n = 200
+    speed = np.where(np.arange(n) < 80, 0.05, 1.0)
+    x = np.concatenate([[0.0], np.cumsum(speed[1:])])
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3] = x
+    T[:, 2, 3] = 0.3 * np.sin(x / 10.0)
+    T[:, 1, 3] = 0.2 * np.cos(x / 7.0)
+    gt = Trajectory(np.arange(n) / 30.0, T)
+    sync = make_length_segment_gt(gt, 0.2)
+    valid = sync.valid_mask()
+    length = x[-1]
+    assert np.all(x[: n // 2][valid[: n // 2]] <= 0.2 * length + 1e-12)
+    assert np.all(x[n // 2:][valid[n // 2:]] >= 0.8 * length - 1e-12)
+    assert valid[:80].all()  # the slow start is all inside the first 20 % of the path
+    assert not valid[99] and not valid[100]  # halves of alignment_error kept apart
+    # an estimate whose scale shrinks by 3.5 over the middle of the path
+    shrink = np.interp(x, [0.3 * length, 0.6 * length], [1.0, 1 / 3.5])
+    est_T = T.copy()
+    est_T[:, :3, 3] = np.concatenate([[np.zeros(3)], np.cumsum(
+        np.diff(T[:, :3, 3], axis=0) * shrink[1:, None], axis=0)])
+    ev = type("Ev", (), {"align": "sim3", "max_time_diff": 0.01, "segment_fraction": 0.15})
+    good = score_trajectory(gt, gt, ev)
+    assert good["scale_drift"] == pytest.approx(1.0, abs=1e-9)
+    bad = score_trajectory(Trajectory(gt.timestamps.copy(), est_T), gt, ev)
+    assert bad["scale_drift"] == pytest.approx(1 / 3.5, rel=1e-6)  # s_start / s_end
+    with pytest.raises(ValueError):
+        make_length_segment_gt(gt, 0.7)

@@ -370,11 +370,50 @@ def make_segment_gt(traj: Trajectory, fraction: float = 0.15) -> Trajectory:
     return Trajectory(traj.timestamps.copy(), T)
 
 
+SCALE_DRIFT_PATH_FRACTION = 0.2  # issue #13: start/end segments of 20 % of the path length
+
+
+def make_length_segment_gt(traj: Trajectory, fraction: float = SCALE_DRIFT_PATH_FRACTION
+                           ) -> Trajectory:
+    """A groundtruthSync-like copy of a full GT whose segments cover a share of the *path*.
+
+    The start segment holds the rows whose travelled distance is ≤ ``fraction`` of the GT
+    path length, the end segment those with ≥ 1 − ``fraction``; rows between become NaN.
+    Why not a share of frames (``make_segment_gt``): a sequence that starts or ends slowly
+    would get segments that barely move, so their Sim(3) scales (and e_s) would rest on
+    millimetres of motion; a share of the path gives both fits the same baseline. Each
+    segment keeps at least 3 rows and stays inside its half of the file, as the e_align
+    split requires.
+    """
+    if not 0.0 < fraction <= 0.5:
+        raise ValueError(f"make_length_segment_gt: fraction must be in (0, 0.5], got {fraction}")
+    n = len(traj)
+    p = traj.T_world_cam[:, :3, 3]
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    total = cum[-1] if n else 0.0
+    # alignment_error's halves overlap in the middle row when N is even (rows ≤ floor(N/2)
+    # and ≥ ceil(N/2), 1-based): keep A before E's first row and E after A's last one
+    a_end, e_start = (n + 1) // 2 - 1, n // 2
+    k_a = min(max(int(np.searchsorted(cum, fraction * total, side="right")), 3), a_end)
+    k_e = max(min(int(np.searchsorted(cum, (1.0 - fraction) * total, side="left")), n - 3),
+              e_start)
+    keep = np.zeros(n, dtype=bool)
+    keep[:k_a] = True
+    keep[k_e:] = True
+    T = traj.T_world_cam.copy()
+    T[~keep] = np.nan
+    T[~keep, 3] = (0.0, 0.0, 0.0, 1.0)
+    return Trajectory(traj.timestamps.copy(), T)
+
+
 def score_trajectory(est: Trajectory, gt: Trajectory, evaluation: Any) -> dict[str, Any]:
     """Metrics of an estimated Trajectory against a per-frame GT, as ``run_sequence`` scores.
 
     gt: one row per (selected) frame, NaN rows where unknown. A GT valid everywhere
     (rendered, ICL-NUIM) is cut to start/end segments (``make_segment_gt``) first.
+    ``scale_drift``: e_s (s_start / s_end, 1 = none) of the same alignment with segments of
+    20 % of the GT path length each (``make_length_segment_gt``; the dataset's own
+    segments when its GT has gaps).
     evaluation: the VO config's ``evaluation`` section (align, max_time_diff,
     segment_fraction).
     """
@@ -394,4 +433,7 @@ def score_trajectory(est: Trajectory, gt: Trajectory, evaluation: Any) -> dict[s
     res.update(e_align=al.e_align, e_scale=al.e_s, e_rot_deg=al.e_r_deg, e_rmse=al.e_rmse)
     if not al.ok:
         res["e_align_reason"] = al.reason
+    # scale drift with segments of 20 % of the path length (issue #13's definition)
+    sd = alignment_error(est, make_length_segment_gt(gt) if valid.all() else gt)
+    res["scale_drift"] = sd.e_s
     return res
