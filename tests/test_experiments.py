@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import stat
 import sys
 import textwrap
 from pathlib import Path
@@ -352,67 +351,7 @@ def test_pairs_report_without_spec_names_the_missing_file(tmp_path: Path) -> Non
 # dso-cpp with a fake binary
 # ------------------------------------------------------------------------------------------
 
-FAKE_DSO = """\
-#!{python}
-# Fake dso_dataset: check the arguments, write result.txt from the ground truth of the
-# sequence (every other frame, scaled ×2 and shifted: e_align must stay ~0).
-import sys, pathlib
-import numpy as np
-args = dict(a.split("=", 1) for a in sys.argv[1:])
-assert args["nogui"] == "1" and args["quiet"] == "1" and args["preset"] == "0", args
-pathlib.Path("args.txt").write_text(" ".join(sys.argv[1:]))
-if "{mode}" == "fail":
-    print("segfault-ish", file=sys.stderr)
-    sys.exit(139)
-files = pathlib.Path(args["files"])
-times = [l.split() for l in (files.parent / "times.txt").read_text().splitlines()]
-assert len(list(files.iterdir())) == len(times)
-gt = np.loadtxt(pathlib.Path(args["calib"]).parent / "groundtruth.txt")
-rows = []
-for i, line in enumerate(times[::2]):
-    t = float(line[1])
-    g = gt[np.argmin(np.abs(gt[:, 0] - t))]
-    rows.append("%.15f %.9f %.9f %.9f %.9f %.9f %.9f %.9f" % (
-        t, 2 * g[1] + 1, 2 * g[2], 2 * g[3] - 3, g[4], g[5], g[6], g[7]))
-pathlib.Path("result.txt").write_text("\\n".join(rows) + "\\n")
-"""
-
-
-def _fake_binary(tmp_path: Path, mode: str) -> Path:
-    exe = tmp_path / f"dso_dataset_{mode}"
-    exe.write_text(FAKE_DSO.format(python=sys.executable, mode=mode))
-    exe.chmod(exe.stat().st_mode | stat.S_IXUSR)
-    return exe
-
-
-def test_dso_cpp_fake_binary(tmp_path: Path) -> None:
-    good, bad = _fake_binary(tmp_path, "ok"), _fake_binary(tmp_path, "fail")
-    p = _write(tmp_path / "s.yaml", f"""\
-        datasets: [{{preset: tiny, frames: 30}}]
-        methods: [dso-cpp]
-        skips: [1, 2]
-        repetitions: 1
-        config:
-          evaluation: {{segment_fraction: 0.5}}
-        dso_cpp: {{binary: {good}}}
-        """)
-    out = run_experiment(p, tmp_path / "out")
-    rows = {r["skip"]: r for r in ResultStore(out).rows()}
-    assert set(rows) == {1, 2}
-    for k, r in rows.items():
-        assert r["status"] == "finished", r["error"]
-        assert r["method"] == "dso-cpp" and r["flow_source"] == "none"
-        assert float(r["e_align"]) < 1e-6 and not r["lost"]
-        run = Path(r["out_dir"])
-        assert len((run / "sequence" / "times.txt").read_text().splitlines()) == len(
-            range(0, 30, k))
-        args = (run / "args.txt").read_text()
-        assert "mode=0" in args and "gamma=" in args and "vignette=" in args
-        assert r["frames"] == len(range(0, 30, k)) and r["keyframes"] == len(range(0, 30, 2 * k))
-    out2 = run_experiment(p, tmp_path / "out2", overrides=[f"dso_cpp.binary={bad}"])
-    rows2 = ResultStore(out2).rows()
-    assert len(rows2) == 2 and all(r["status"] == "failed" for r in rows2)
-    assert "exited with code 139" in rows2[0]["error"] and "segfault-ish" in rows2[0]["error"]
+# the fake-binary tests of dso-cpp are in tests/test_dso_cpp.py
 
 
 def test_dso_cpp_missing_binary(tmp_path: Path) -> None:

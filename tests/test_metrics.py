@@ -14,8 +14,8 @@ from flownorm_vo.evaluation.metrics import (
     ate,
     make_length_segment_gt,
     make_segment_gt,
-    score_trajectory,
     rpe,
+    score_trajectory,
     trajectory_length,
     umeyama,
 )

@@ -5,11 +5,27 @@ write the skipped sequence as a TUM-MonoVO folder (every k-th image, symlinked o
 written, and the matching ``times.txt`` lines, so timestamps stay those of the original
 sequence), call::
 
-    dso_dataset files=SEQ/images calib=… [gamma=… vignette=…] nogui=1 preset=P mode=M quiet=1
+    dso_dataset files=SEQ/images calib=… [gamma=… vignette=…] nogui=1 preset=P mode=M
+                quiet=1 nolog=1 sampleoutput=1
 
-in the run folder, read the ``result.txt`` it writes there (TUM format, camera-to-world,
-poses of the marginalised keyframes; reference.md §3.6) and score it exactly like our
-runs (:func:`~flownorm_vo.evaluation.metrics.score_trajectory`).
+in the run folder and score like with like (reference.md §3.6–3.7):
+
+* ``metrics``: every tracked frame. DSO's result.txt holds the marginalised keyframes only
+  (``setting_onlyLogKFPoses``); ``sampleoutput=1`` makes it print each tracked frame's
+  camera-to-world pose to stdout (``OUT: Current Frame ID (time T, internal ID J).
+  CameraToWorld:`` and three rows of the 3×4 matrix, ``SampleOutputWrapper::publishCamPose``).
+  :func:`parse_dso_stdout` reads them; they are written as the run's ``trajectory.txt``
+  (TUM) and scored like our trajectory.txt. These are the poses at tracking time, as
+  DSO reports them live.
+* ``keyframe_metrics``: result.txt, scored like our keyframes.txt.
+* Losses: ``LOST!!`` (DSO stops there) and every ``RESETTING!`` (a failed initialisation
+  or a requested full reset: DSO starts a new system with a new scale) count as a loss.
+  Only the poses printed after the last reset are kept: the earlier ones belong to a
+  system DSO threw away, and result.txt holds only the last system's keyframes too.
+
+Both are scored exactly like our runs (:func:`~flownorm_vo.evaluation.metrics.score_trajectory`).
+The child's wall time and max RSS (``os.wait4``) go into summary.json, with the ms per frame
+DSO prints itself.
 
 TUM-MonoVO folders (and our rendered sequences) are passed with their own camera.txt,
 pcalib.txt and vignette.png, so DSO undistorts them itself. Other layouts (ICL-NUIM,
@@ -21,9 +37,12 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
+import signal
 import subprocess
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -125,8 +144,130 @@ def dso_arguments(binary: str, files: dict[str, Path | None], settings: dict[str
     if files.get("vignette") is not None:
         args.append(f"vignette={files['vignette']}")
     args += ["nogui=1", f"preset={int(settings.get('preset', 0))}", f"mode={int(mode)}",
-             "quiet=1", *[str(a) for a in settings.get("extra_args", [])]]
+             "quiet=1", "nolog=1", "sampleoutput=1",
+             *[str(a) for a in settings.get("extra_args", [])]]
     return args, int(mode)
+
+
+_FRAME_RE = re.compile(r"^OUT: Current Frame (-?\d+) \(time ([-+0-9.eE]+), internal ID (-?\d+)\)")
+_MS_RE = re.compile(r"^([0-9.]+)ms per frame \((single|multi) core\)")
+
+
+@dataclass
+class DsoLog:
+    """What dso_dataset printed: per-frame poses of its last system, resets, LOST, timing.
+
+    frame_ids: (N,) incoming ids (index of the image in the folder DSO read) of the frames
+    tracked after the last reset; T_world_cam: (N, 4, 4) their camera-to-world poses;
+    reset_after: for each ``RESETTING!``, the incoming id of the last frame printed before
+    it (−1: none yet); lost: ``LOST!!`` was printed; dropped_before_reset: poses printed by
+    systems DSO reset; ms_per_frame: DSO's own "ms per frame" figures (single/multi core).
+    """
+
+    frame_ids: np.ndarray
+    T_world_cam: np.ndarray
+    reset_after: list[int] = field(default_factory=list)
+    lost: bool = False
+    dropped_before_reset: int = 0
+    ms_per_frame: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def losses(self) -> int:
+        """A loss for DSO: LOST or any reset (issue #13's definition)."""
+        return int(self.lost) + len(self.reset_after)
+
+
+def parse_dso_stdout(text: str, source: str | Path = "dso_stdout.txt") -> DsoLog:
+    """Parse dso_dataset's stdout (run with ``sampleoutput=1``); see :class:`DsoLog`.
+
+    Raises InputError naming ``source`` and the line when a pose header is not followed by
+    three rows of four finite numbers (a truncated or garbled log).
+    """
+    lines = text.splitlines()
+    ids: list[int] = []
+    poses: list[np.ndarray] = []
+    resets: list[int] = []
+    lost = False
+    dropped = 0
+    last_id = -1
+    ms: dict[str, float] = {}
+    i = 0
+    while i < len(lines):
+        line = lines[i].strip()
+        m = _FRAME_RE.match(line)
+        if m:
+            rows = []
+            for j in range(1, 4):
+                vals = lines[i + j].split() if i + j < len(lines) else []
+                try:
+                    row = [float(v) for v in vals]
+                except ValueError:
+                    row = []
+                if len(row) != 4 or not all(np.isfinite(row)):
+                    raise InputError(Path(source), "pose header not followed by three rows of "
+                                     "the 3x4 camera-to-world matrix", line=i + j + 1)
+                rows.append(row)
+            T = np.eye(4)
+            T[:3] = np.asarray(rows)
+            last_id = int(m.group(1))
+            ids.append(last_id)
+            poses.append(T)
+            i += 4
+            continue
+        if line.startswith("RESETTING!"):
+            resets.append(last_id)
+            dropped += len(ids)
+            ids, poses = [], []
+        elif line.startswith("LOST!!"):
+            lost = True
+        else:
+            mm = _MS_RE.match(line)
+            if mm:
+                ms[mm.group(2)] = float(mm.group(1))
+        i += 1
+    T_all = np.stack(poses) if poses else np.zeros((0, 4, 4))
+    return DsoLog(np.asarray(ids, np.int64), T_all, resets, lost, dropped, ms)
+
+
+def run_child(args: list[str], cwd: Path, stdout_path: Path, stderr_path: Path,
+              timeout_s: float) -> tuple[int | None, float, float]:
+    """Run ``args`` with output to files; (exit code or None on timeout, wall s, max RSS MB).
+
+    Why os.wait4: it returns this child's own resource usage, so the max RSS is the
+    child's and not the largest of every child this process ever waited for
+    (RUSAGE_CHILDREN).
+    """
+    with open(stdout_path, "wb") as out, open(stderr_path, "wb") as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(args, cwd=cwd, stdout=out, stderr=err)
+        rc: int | None = None
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                rc = os.waitstatus_to_exitcode(status)
+                proc.returncode = rc
+                break
+            if time.perf_counter() - t0 > timeout_s:
+                proc.send_signal(signal.SIGKILL)
+                _, status, usage = os.wait4(proc.pid, 0)
+                proc.returncode = -9
+                rc = None
+                break
+            time.sleep(0.02)
+        wall = time.perf_counter() - t0
+    return rc, wall, usage.ru_maxrss / 1024.0  # Linux: kilobytes
+
+
+def _trajectory_of(log: DsoLog, times_path: Path, src: Path):
+    from flownorm_vo.trajectory import Trajectory
+
+    stamps = [float(ln.split()[1]) for ln in times_path.read_text().splitlines() if ln.strip()]
+    if len(log.frame_ids) and (log.frame_ids.min() < 0 or log.frame_ids.max() >= len(stamps)):
+        raise InputError(src, f"frame id {int(log.frame_ids.max())} outside the "
+                         f"{len(stamps)} images DSO was given")
+    t = np.asarray(stamps, np.float64)[log.frame_ids]
+    order = np.argsort(t, kind="stable")
+    return Trajectory(t[order], log.T_world_cam[order])
 
 
 def run_dso_cpp(task: RunTask) -> dict[str, Any]:
@@ -142,7 +283,7 @@ def run_dso_cpp(task: RunTask) -> dict[str, Any]:
     from flownorm_vo.datasets import DatasetOptions, open_dataset
     from flownorm_vo.datasets.detect import detect_layout
     from flownorm_vo.evaluation.metrics import score_trajectory
-    from flownorm_vo.trajectory import read_tum
+    from flownorm_vo.trajectory import read_tum, write_tum
 
     settings = task.dso_cpp
     binary = settings.get("binary")
@@ -177,33 +318,36 @@ def run_dso_cpp(task: RunTask) -> dict[str, Any]:
     result = out / "result.txt"
     if result.exists():
         result.unlink()
-    t0 = time.perf_counter()
-    try:
-        proc = subprocess.run(args, cwd=out, capture_output=True, text=True,
-                              timeout=float(settings.get("timeout_s", 3600.0)), check=False)
-        stdout, stderr, rc = proc.stdout, proc.stderr, proc.returncode
-    except subprocess.TimeoutExpired as exc:
-        stdout = exc.stdout if isinstance(exc.stdout, str) else ""
-        stderr = exc.stderr if isinstance(exc.stderr, str) else ""
-        rc = None
-    wall = time.perf_counter() - t0
-    (out / "dso_stdout.txt").write_text(stdout or "")
-    (out / "dso_stderr.txt").write_text(stderr or "")
+    stdout_path, stderr_path = out / "dso_stdout.txt", out / "dso_stderr.txt"
+    rc, wall, rss_mb = run_child(args, out, stdout_path, stderr_path,
+                                 float(settings.get("timeout_s", 3600.0)))
+    stdout = stdout_path.read_text(errors="replace")
+    stderr = stderr_path.read_text(errors="replace")
     if not result.is_file() or result.stat().st_size == 0:
         why = "timed out" if rc is None else f"exited with code {rc}"
         tail = (stderr or stdout or "").strip().splitlines()[-1:] or ["no output"]
         raise RuntimeError(f"dso_dataset {why} without writing result.txt ({tail[0]})")
-    est = read_tum(result, allow_unsorted=True)
-    lost = "LOST" in (stdout or "")
+    keyframes = read_tum(result, allow_unsorted=True)
+    log = parse_dso_stdout(stdout, stdout_path)
+    frames = _trajectory_of(log, seq / "times.txt", stdout_path)
+    write_tum(out / "trajectory.txt", frames)
     summary: dict[str, Any] = {
         "status": "finished", "error": "" if rc == 0 else
         ("timed out" if rc is None else f"dso_dataset exited with code {rc}"),
-        "frames": n_frames, "frames_tracked": len(est), "keyframes": len(est),
-        "losses": int(lost), "resets": [], "fps": n_frames / wall if wall > 0 else None,
-        "wall_time_s": wall, "method": "dso-cpp", "dso_mode": mode,
+        "frames": n_frames, "frames_tracked": len(frames), "keyframes": len(keyframes),
+        "losses": log.losses, "lost_tracking": log.lost,
+        "resets": [{"frame": int(f), "reason": "dso reset"} for f in log.reset_after],
+        "poses_dropped_by_resets": log.dropped_before_reset,
+        "fps": n_frames / wall if wall > 0 else None, "wall_time_s": wall,
+        "wall_ms_per_frame": 1e3 * wall / max(n_frames, 1), "max_rss_mb": rss_mb,
+        "dso_ms_per_frame": log.ms_per_frame, "method": "dso-cpp", "dso_mode": mode,
         "command": " ".join(args),
     }
     if gt is not None:
-        summary["metrics"] = score_trajectory(est, gt, cfg.evaluation)
+        if len(frames) == 0:
+            raise RuntimeError("dso_dataset printed no frame poses (was sampleoutput=1 "
+                               "dropped?); see dso_stdout.txt")
+        summary["metrics"] = score_trajectory(frames, gt, cfg.evaluation)
+        summary["keyframe_metrics"] = score_trajectory(keyframes, gt, cfg.evaluation)
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary

@@ -187,6 +187,65 @@ def runs_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+_DISPLAY = {"dso-cpp": "DSO C++", "dso": "ours dso", "flownorm": "ours flownorm",
+            "flowinit": "ours flowinit"}
+
+
+def _display(label: str) -> str:
+    base, _, flow = label.partition("+")
+    return _DISPLAY.get(base, base) + (f" ({flow})" if flow else "")
+
+
+def _median(values: list[float]) -> float:
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.median(finite)) if len(finite) == len(values) and finite else math.inf
+
+
+def precision_markdown(rows: list[dict[str, Any]]) -> str:
+    """A table per sequence and skip: one line per method (issue #13's precision sweep).
+
+    Columns: ATE of every tracked frame (% of the GT path length; ours: trajectory.txt,
+    DSO C++: the per-frame poses it prints), its ratio to DSO C++'s, ATE of the keyframes
+    (ours: keyframes.txt, DSO: result.txt), e_align, scale drift (e_s with segments of
+    20 % of the path; 1 = none), losses (ours: resets after a lost track; DSO: LOST or
+    any reset), frames tracked / given. Repetitions: medians (∞ if any run has no value),
+    losses summed.
+    """
+    rows = normalise_rows(rows)
+    labels = method_labels(rows)
+    cells: dict[tuple[str, int], dict[str, list[dict[str, Any]]]] = defaultdict(
+        lambda: defaultdict(list))
+    for r in rows:
+        cells[(r["dataset"], r["skip"])][labels[(r["method"], r["flow_source"])]].append(r)
+    out = []
+    for (dataset, skip) in sorted(cells):
+        by = cells[(dataset, skip)]
+        ref = by.get("dso-cpp")
+        ref_ate = _median([as_float(r.get("ate_percent")) for r in ref]) if ref else math.nan
+        out += [f"#### {dataset}, skip {skip}", "",
+                "| method | ATE % (frames) | ÷ DSO C++ | ATE % (keyframes) | e_align | "
+                "scale drift | losses | tracked / frames |",
+                "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for lab in sorted(by, key=_label_key):
+            rs = by[lab]
+            ate_p = _median([as_float(r.get("ate_percent")) for r in rs])
+            ratio = (ate_p / ref_ate if math.isfinite(ate_p) and math.isfinite(ref_ate)
+                     and ref_ate > 0 else math.nan)
+            tracked = "/".join(str(r.get("frames_tracked")) for r in rs)
+            frames = rs[0].get("frames")
+            failed = sum(r["status"] != "finished" for r in rs)
+            out.append(
+                f"| {_display(lab)}{' (' + str(len(rs)) + ' runs)' if len(rs) > 1 else ''} | "
+                f"{_fmt(ate_p, 3)} | {'–' if not math.isfinite(ratio) else f'{ratio:.2f}'} | "
+                f"{_fmt(_median([as_float(r.get('kf_ate_percent')) for r in rs]), 3)} | "
+                f"{_fmt(_median([r['e_align'] for r in rs]), 3)} | "
+                f"{_fmt(_median([as_float(r.get('scale_drift')) for r in rs]), 4)} | "
+                f"{sum(int(r.get('losses') or 0) for r in rs)}"
+                f"{f' ({failed} failed)' if failed else ''} | {tracked} / {frames} |")
+        out.append("")
+    return "\n".join(out)
+
+
 def _pyplot() -> Any:
     import matplotlib
 
@@ -442,6 +501,10 @@ def make_report(results_path: str | Path, out_dir: str | Path | None = None) -> 
         "## Table I (per sequence)\n\n" + table_i_markdown(scores) +
         "\n`✗n`: runs at skips 1–5 without a finite e_align (not averaged in).\n\n"
         "## Runs per method\n\n" + runs_markdown(rows) +
+        "\n## Per sequence and skip\n\nATE in % of the GT path length (Sim(3)-aligned); "
+        "scale drift: e_s of the TUM-MonoVO alignment with segments of 20 % of the path "
+        "(1 = none); losses: ours a reset after a lost track, DSO C++ LOST or any reset.\n\n"
+        + precision_markdown(rows) +
         f"\n## Cumulative alignment error\n\n![cumulative]({cum.name})\n\n"
         f"## Max skips per sequence\n\n![max skips]({bars.name})\n")
     return [md, cum, bars]

@@ -20,7 +20,10 @@ from flownorm_vo.experiments.store import ResultStore
 
 log = logging.getLogger(__name__)
 
-METRIC_KEYS = ("e_align", "e_scale", "e_rot_deg", "e_rmse", "ate_rmse", "ate_percent")
+METRIC_KEYS = ("e_align", "e_scale", "e_rot_deg", "e_rmse", "ate_rmse", "ate_percent",
+               "scale_drift")
+# keyframe scores (our keyframes.txt, DSO's result.txt) lifted into the row with this prefix
+KEYFRAME_KEYS = ("e_align", "ate_rmse", "ate_percent", "scale_drift")
 
 
 def _base_row(task: RunTask) -> dict[str, Any]:
@@ -46,11 +49,14 @@ def row_from_summary(task: RunTask, summary: dict[str, Any], wall_s: float) -> d
     losses = int(summary.get("losses", 0) or 0)
     status = str(summary.get("status", "finished"))
     row = _base_row(task)
+    kf_metrics = dict(summary.get("keyframe_metrics") or {})
     row.update({
         "status": "finished" if status == "finished" else "failed",
         "error": summary.get("error") or ("" if status == "finished" else status),
         **{k: metrics[k] for k in METRIC_KEYS},
+        **{f"kf_{k}": kf_metrics.get(k, math.inf) for k in KEYFRAME_KEYS},
         "metrics": metrics,
+        "keyframe_metrics": kf_metrics,
         "losses": losses,
         "resets": summary.get("resets", []),
         "lost": bool(losses > 0 or status != "finished" or not math.isfinite(e_align)),
@@ -68,7 +74,9 @@ def failed_row(task: RunTask, message: str, wall_s: float = math.nan) -> dict[st
     """Row of a run that raised (or whose worker died): failed, lost, every metric inf."""
     row = _base_row(task)
     row.update({"status": "failed", "error": message, **{k: math.inf for k in METRIC_KEYS},
-                "metrics": {}, "losses": 0, "resets": [], "lost": True, "frames": None,
+                **{f"kf_{k}": math.inf for k in KEYFRAME_KEYS},
+                "metrics": {}, "keyframe_metrics": {}, "losses": 0, "resets": [], "lost": True,
+                "frames": None,
                 "frames_tracked": None, "keyframes": None, "fps": None,
                 "wall_time_s": wall_s})
     return row
@@ -79,7 +87,37 @@ def _run_ours(task: RunTask) -> dict[str, Any]:
     from flownorm_vo.run import run_sequence
 
     cfg = from_dict(Config, task.vo_config, source=f"run {task.run_id}")
-    return run_sequence(task.dataset_path, cfg, task.out_dir, progress=False)
+    summary = run_sequence(task.dataset_path, cfg, task.out_dir, progress=False)
+    kf = score_keyframes(Path(task.out_dir) / "keyframes.txt", task.dataset_path, cfg)
+    if kf is not None:
+        summary["keyframe_metrics"] = kf
+    return summary
+
+
+def score_keyframes(path: Path, dataset_path: str | Path, cfg: Any) -> dict[str, Any] | None:
+    """Metrics of a keyframes.txt against the run's ground truth (None: no GT or no file).
+
+    Why here: issue #13 compares our keyframes.txt with DSO's result.txt (keyframes
+    only), like with like; run_sequence scores trajectory.txt only.
+    """
+    from flownorm_vo.datasets import DatasetOptions, open_dataset
+    from flownorm_vo.evaluation.metrics import score_trajectory
+    from flownorm_vo.trajectory import read_tum
+
+    if not path.is_file() or path.stat().st_size == 0:
+        return None
+    d = cfg.dataset
+    ds = open_dataset(Path(dataset_path), DatasetOptions(
+        start=d.start, end=d.end, skip=d.skip, max_frames=d.max_frames,
+        photometric="none", prefetch=0))
+    try:
+        gt = ds.ground_truth
+    finally:
+        if hasattr(ds, "close"):
+            ds.close()
+    if gt is None:
+        return None
+    return score_trajectory(read_tum(path, allow_unsorted=True), gt, cfg.evaluation)
 
 
 def execute_task(task: RunTask) -> dict[str, Any]:

@@ -28,7 +28,8 @@ from flownorm_vo.errors import InputError
 CSV_COLUMNS = (
     "run_id", "spec_hash", "run_hash", "dataset", "method", "flow_source", "skip",
     "repetition", "seed", "status", "error", "e_align", "e_scale", "e_rot_deg", "e_rmse",
-    "ate_rmse", "ate_percent", "losses", "resets", "lost", "frames", "frames_tracked",
+    "ate_rmse", "ate_percent", "scale_drift", "kf_e_align", "kf_ate_percent",
+    "kf_scale_drift", "losses", "resets", "lost", "frames", "frames_tracked",
     "keyframes", "fps", "wall_time_s", "out_dir",
 )
 
