@@ -367,3 +367,6 @@ def test_dso_cpp_missing_binary(tmp_path: Path) -> None:
     task = expand_grid(loaded, prepare_datasets(loaded, tmp_path / "o"), tmp_path / "o")[0]
     with pytest.raises(ConfigError, match="not an executable"):
         run_dso_cpp(task)
+    task.dso_cpp["binary"] = "$FLOWNORM_TEST_UNSET_VARIABLE/dso_dataset"
+    with pytest.raises(ConfigError, match="environment variable that is not set"):
+        run_dso_cpp(task)

@@ -51,6 +51,7 @@ import numpy as np
 
 from flownorm_vo.errors import ConfigError, InputError
 from flownorm_vo.experiments.grid import RunTask
+from flownorm_vo.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -258,8 +259,8 @@ def run_child(args: list[str], cwd: Path, stdout_path: Path, stderr_path: Path,
     return rc, wall, usage.ru_maxrss / 1024.0  # Linux: kilobytes
 
 
-def _trajectory_of(log: DsoLog, times_path: Path, src: Path):
-    from flownorm_vo.trajectory import Trajectory
+def frame_trajectory(log: DsoLog, times_path: Path, src: Path) -> Trajectory:
+    """The per-frame poses of ``log`` as a Trajectory stamped from the times.txt DSO read."""
 
     stamps = [float(ln.split()[1]) for ln in times_path.read_text().splitlines() if ln.strip()]
     if len(log.frame_ids) and (log.frame_ids.min() < 0 or log.frame_ids.max() >= len(stamps)):
@@ -289,7 +290,11 @@ def run_dso_cpp(task: RunTask) -> dict[str, Any]:
     binary = settings.get("binary")
     if not binary:
         raise ConfigError("method dso-cpp needs 'dso_cpp.binary'")
-    binary_path = Path(os.path.expandvars(os.path.expanduser(str(binary))))
+    text = os.path.expandvars(os.path.expanduser(str(binary)))
+    if "$" in text:
+        raise ConfigError(f"dso_cpp.binary '{text}' names an environment variable that is not "
+                          "set (export it, or --set dso_cpp.binary=/path/to/dso_dataset)")
+    binary_path = Path(text)
     if not (binary_path.is_file() and os.access(binary_path, os.X_OK)):
         raise ConfigError(f"dso_cpp.binary '{binary_path}' is not an executable file")
     cfg = from_dict(Config, task.vo_config, source=f"run {task.run_id}")
@@ -329,7 +334,7 @@ def run_dso_cpp(task: RunTask) -> dict[str, Any]:
         raise RuntimeError(f"dso_dataset {why} without writing result.txt ({tail[0]})")
     keyframes = read_tum(result, allow_unsorted=True)
     log = parse_dso_stdout(stdout, stdout_path)
-    frames = _trajectory_of(log, seq / "times.txt", stdout_path)
+    frames = frame_trajectory(log, seq / "times.txt", stdout_path)
     write_tum(out / "trajectory.txt", frames)
     summary: dict[str, Any] = {
         "status": "finished", "error": "" if rc == 0 else
