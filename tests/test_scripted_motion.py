@@ -135,3 +135,32 @@ def test_slow_turn_preset_slows_to_a_tenth_while_turning():
     w = angular_speed(s.T_world_cam, 1 / cfg.fps)
     slow = (v < 0.11) & (w > 29.0)
     assert slow.sum() > 2 * cfg.fps  # over two seconds at ~0.1 m/s and ~30 °/s
+
+
+def test_precision_sweep_sequences_cover_the_asked_motions():
+    """configs/experiments/precision_sweep.yaml: issue #13's ranges, checked on the poses."""
+    from pathlib import Path
+
+    from flownorm_vo.config import merge_dicts
+    from flownorm_vo.experiments.spec import load_spec
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "configs" / "experiments"
+                     / "precision_sweep.yaml").spec
+    assert len(spec.datasets) >= 8 and set(spec.methods) == {"dso-cpp", "dso", "flownorm"}
+    assert len({e.seed for e in spec.datasets}) == len(spec.datasets)
+    slow_turns = rot_dominant = 0
+    for e in spec.datasets:
+        cfg = config_from_dict(merge_dicts({}, e.render), e.name, base=load_preset(e.preset))
+        assert (cfg.camera.width, cfg.camera.height) == (640, 480)
+        ph = cfg.photometric
+        assert ph.response != "linear" and ph.vignette > 0 and ph.exposure_stops > 0
+        assert ph.noise_std > 0
+        s = setup_sequence(cfg, frames=e.frames, seed=e.seed)
+        v = linear_speed(s.T_world_cam, 1 / cfg.fps)
+        w = angular_speed(s.T_world_cam, 1 / cfg.fps)
+        assert 300 <= len(s.T_world_cam) <= 450, e.name
+        assert 0.3 <= v.mean() <= 0.9, (e.name, v.mean())
+        assert 20.0 <= w.max() <= 55.5, (e.name, w.max())
+        slow_turns += bool(np.any((v < 0.12) & (w > 20)))
+        rot_dominant += bool(np.any((v < 0.07) & (w > 40)))
+    assert slow_turns >= 3 and rot_dominant >= 1
