@@ -171,10 +171,10 @@ def main() -> None:
     load1 = os.getloadavg()
     print(f"load average {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f} at the end\n")
     ref = {(r["sequence"], r["round"]): r for r in results if r["run"] == "dso-cpp"}
-    print("| sequence | run | frames | wall s | wall ms / input frame | loop ms / frame | "
-          "tracking ms / frame | max RSS MB | ATE % | losses | wall ÷ DSO | RSS ÷ DSO | "
-          "ATE ÷ DSO |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| sequence | run | exit | frames (tracked) | wall s | wall ms / input frame | "
+          "loop ms / frame | tracking ms / frame | max RSS MB | ATE % | losses | wall ÷ DSO | "
+          "RSS ÷ DSO | ATE ÷ DSO |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     ratios: dict[str, dict[str, list[float]]] = {}
     for r in results:
         d = ref.get((r["sequence"], r["round"]), {})
@@ -188,7 +188,9 @@ def main() -> None:
             q["rss"].append(rr)
             q["ate"].append(ra)
             q["loop"].append(_ratio(r["loop_ms"], d.get("loop_ms")))
-        print(f"| {r['sequence']} | {LABELS[r['run']]} | {r['frames']} | {r['wall_s']:.1f} | "
+        status = "ok" if r["rc"] == 0 else ("timeout" if r["rc"] is None else str(r["rc"]))
+        print(f"| {r['sequence']} | {LABELS[r['run']]} | {status} | {r['frames']} "
+              f"({r['tracked']}) | {r['wall_s']:.1f} | "
               f"{wall_ms:.1f} | {_f(r['loop_ms'])} | {_f(r['track_ms'])} | "
               f"{_f(r['max_rss_mb'], 0)} | {_f(r['ate_percent'], 3)} | {r['losses']} | "
               f"{_f(rw, 2)} | {_f(rr, 2)} | {_f(ra, 2)} |")

@@ -210,3 +210,25 @@ def test_real_dso_binary_tracks_a_rendered_sequence(tmp_path: Path) -> None:
     assert r["status"] == "finished", r["error"]
     assert r["frames_tracked"] > 100 and r["keyframes"] >= 5
     assert float(r["ate_percent"]) < 1.0
+
+
+def test_precision_tables_put_ours_beside_dso_cpp() -> None:
+    from flownorm_vo.experiments.report import precision_markdown, precision_overview_markdown
+
+    def row(method, flow, skip, ate, drift, losses=0, status="finished"):
+        return {"dataset": "seq", "method": method, "flow_source": flow, "skip": skip,
+                "e_align": 0.01, "lost": losses > 0, "status": status, "losses": losses,
+                "ate_percent": ate, "kf_ate_percent": ate / 2, "scale_drift": drift,
+                "frames_tracked": 90, "frames": 100}
+
+    rows = [row("dso-cpp", "none", 1, 0.01, 1.0), row("dso", "none", 1, 0.05, 0.8),
+            row("flownorm", "dis", 1, 0.012, 0.99, losses=1),
+            row("dso-cpp", "none", 4, float("inf"), float("inf"), status="failed")]
+    md = precision_markdown(rows)
+    assert "#### seq, skip 1" in md and "#### seq, skip 4" in md
+    assert "| ours dso | 0.05 | 5.00 | 0.025 | 0.01 | 0.8 | 0 | 90 / 100 |" in md
+    assert "| ours flownorm | 0.012 | 1.20 |" in md
+    assert "| DSO C++ | ∞ | – | ∞ | 0.01 | ∞ | 0 (1 failed) |" in md
+    ov = precision_overview_markdown(rows)
+    assert "| seq | 1 | 0.01 | 0.05 (×5) | 0.012 (×1.2) | 1 | 0.8 | 0.99 | 0 / 0 / 1 |" in ov
+    assert "| seq | 4 | ∞ | – | – | ∞ | – | – | 1 / – / – |" in ov

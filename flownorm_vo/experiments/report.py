@@ -196,6 +196,11 @@ def _display(label: str) -> str:
     return _DISPLAY.get(base, base) + (f" ({flow})" if flow else "")
 
 
+def _reference_first(label: str) -> tuple[int, tuple[int, str]]:
+    """Precision tables list DSO C++ (the reference) first, then Table I's order."""
+    return (0 if label.split("+")[0] == "dso-cpp" else 1, _label_key(label))
+
+
 def _median(values: list[float]) -> float:
     finite = [v for v in values if math.isfinite(v)]
     return float(np.median(finite)) if len(finite) == len(values) and finite else math.inf
@@ -226,7 +231,7 @@ def precision_markdown(rows: list[dict[str, Any]]) -> str:
                 "| method | ATE % (frames) | ÷ DSO C++ | ATE % (keyframes) | e_align | "
                 "scale drift | losses | tracked / frames |",
                 "|---|---:|---:|---:|---:|---:|---:|---:|"]
-        for lab in sorted(by, key=_label_key):
+        for lab in sorted(by, key=_reference_first):
             rs = by[lab]
             ate_p = _median([as_float(r.get("ate_percent")) for r in rs])
             ratio = (ate_p / ref_ate if math.isfinite(ate_p) and math.isfinite(ref_ate)
@@ -244,6 +249,43 @@ def precision_markdown(rows: list[dict[str, Any]]) -> str:
                 f"{f' ({failed} failed)' if failed else ''} | {tracked} / {frames} |")
         out.append("")
     return "\n".join(out)
+
+
+def precision_overview_markdown(rows: list[dict[str, Any]]) -> str:
+    """One line per (sequence, skip): ATE % of every method with its ratio to DSO C++'s,
+    scale drift and losses side by side (the targets of issue #13 at a glance)."""
+    rows = normalise_rows(rows)
+    labels = method_labels(rows)
+    labs = sorted({labels[(r["method"], r["flow_source"])] for r in rows}, key=_reference_first)
+    cell: dict[tuple[str, int, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        cell[(r["dataset"], r["skip"], labels[(r["method"], r["flow_source"])])].append(r)
+    keys = sorted({(d, k) for d, k, _ in cell})
+    head = ("| sequence | skip | " + " | ".join(f"{_display(lab)} ATE %" for lab in labs)
+            + " | " + " | ".join(f"{_display(lab)} scale drift" for lab in labs)
+            + " | losses (" + " / ".join(_display(lab) for lab in labs) + ") |")
+    lines = [head, "|---|---:|" + "---:|" * (2 * len(labs) + 1)]
+    for d, k in keys:
+        ref = cell.get((d, k, "dso-cpp"))
+        ref_ate = _median([as_float(r.get("ate_percent")) for r in ref]) if ref else math.nan
+        ates, drifts, losses = [], [], []
+        for lab in labs:
+            rs = cell.get((d, k, lab), [])
+            if not rs:
+                ates.append("–")
+                drifts.append("–")
+                losses.append("–")
+                continue
+            a = _median([as_float(r.get("ate_percent")) for r in rs])
+            ratio = (f" (×{a / ref_ate:.2g})" if lab != "dso-cpp" and math.isfinite(a)
+                     and math.isfinite(ref_ate) and ref_ate > 0 else "")
+            ates.append(_fmt(a, 3) + ratio)
+            drifts.append(_fmt(_median([as_float(r.get("scale_drift")) for r in rs]), 3))
+            losses.append(str(sum(int(r.get("losses") or 0) for r in rs)
+                              + sum(r["status"] != "finished" for r in rs)))
+        lines.append(f"| {d} | {k} | " + " | ".join(ates) + " | " + " | ".join(drifts)
+                     + " | " + " / ".join(losses) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _pyplot() -> Any:
@@ -504,7 +546,9 @@ def make_report(results_path: str | Path, out_dir: str | Path | None = None) -> 
         "\n## Per sequence and skip\n\nATE in % of the GT path length (Sim(3)-aligned); "
         "scale drift: e_s of the TUM-MonoVO alignment with segments of 20 % of the path "
         "(1 = none); losses: ours a reset after a lost track, DSO C++ LOST or any reset.\n\n"
-        + precision_markdown(rows) +
+        + "### Overview\n\n" + precision_overview_markdown(rows) + "\n"
+        "(×r: ATE ÷ DSO C++'s on the same sequence and skip; a failed run counts as a "
+        "loss here.)\n\n" + precision_markdown(rows) +
         f"\n## Cumulative alignment error\n\n![cumulative]({cum.name})\n\n"
         f"## Max skips per sequence\n\n![max skips]({bars.name})\n")
     return [md, cum, bars]
