@@ -232,3 +232,23 @@ def test_precision_tables_put_ours_beside_dso_cpp() -> None:
     ov = precision_overview_markdown(rows)
     assert "| seq | 1 | 0.01 | 0.05 (×5) | 0.012 (×1.2) | 1 | 0.8 | 0.99 | 0 / 0 / 1 |" in ov
     assert "| seq | 4 | ∞ | – | – | ∞ | – | – | 1 / – / – |" in ov
+
+
+def test_bench_vs_dso_reports_the_dso_run(tmp_path: Path) -> None:
+    import json
+    import subprocess
+
+    from flownorm_vo.synth import load_preset, render_sequence
+
+    seq = tmp_path / "seq"
+    render_sequence(load_preset("tiny"), seq, frames=N)
+    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_vs_dso.py"
+    proc = subprocess.run(
+        [sys.executable, str(script), str(seq), "--dso", str(_fake_binary(tmp_path, "ok")),
+         "--runs", "dso-cpp", "--out", str(tmp_path / "bench"), "--json",
+         str(tmp_path / "b.json")], capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert f"| seq | DSO C++ | ok | {N} ({N - 1}) |" in proc.stdout
+    assert "load average" in proc.stdout
+    (run,) = json.loads((tmp_path / "b.json").read_text())["runs"]
+    assert run["ate_percent"] < 1e-5 and run["loop_ms"] == 12.5 and run["max_rss_mb"] > 1
