@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flownorm_vo.errors import ConfigError
+from flownorm_vo.synth.config import TrajectorySpec
 from flownorm_vo.synth.motion import euler_to_rot
 
 _SAMPLES_PER_PIECE = 512  # arc-length table resolution (relative speed error ~1e-6)
@@ -189,7 +190,8 @@ class ScriptedMotion:
         return T
 
 
-def make_scripted_motion(spec, duration: float, src: str = "trajectory") -> ScriptedMotion:
+def make_scripted_motion(spec: TrajectorySpec, duration: float, src: str = "trajectory"
+                         ) -> ScriptedMotion:
     """ScriptedMotion from a ``TrajectorySpec`` of kind ``scripted`` covering ``duration`` s.
 
     Raises ConfigError (naming ``src``) when the script is shorter than the sequence, an open
@@ -200,9 +202,9 @@ def make_scripted_motion(spec, duration: float, src: str = "trajectory") -> Scri
     if not segs:
         raise ConfigError(f"{src}: trajectory kind 'scripted' needs 'trajectory.segments'")
     try:
-        path = WaypointPath(np.asarray(spec.waypoints, np.float64).reshape(-1, 3)
-                            if spec.waypoints and all(len(w) == 3 for w in spec.waypoints)
-                            else np.zeros((0, 3)), spec.closed)
+        if not all(len(w) == 3 for w in spec.waypoints):
+            raise ValueError("every waypoint is [x, y, z]")
+        path = WaypointPath(np.asarray(spec.waypoints, np.float64).reshape(-1, 3), spec.closed)
     except ValueError as exc:
         raise ConfigError(f"{src}: trajectory.waypoints: {exc}") from exc
     durations = np.array([s.duration for s in segs], np.float64)
