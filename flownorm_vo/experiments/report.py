@@ -280,7 +280,7 @@ def precision_overview_markdown(rows: list[dict[str, Any]]) -> str:
             ratio = (f" (×{a / ref_ate:.2g})" if lab != "dso-cpp" and math.isfinite(a)
                      and math.isfinite(ref_ate) and ref_ate > 0 else "")
             ates.append(_fmt(a, 3) + ratio)
-            drifts.append(_fmt(_median([as_float(r.get("scale_drift")) for r in rs]), 3))
+            drifts.append(_fmt(_median([as_float(r.get("scale_drift")) for r in rs]), 4))
             losses.append(str(sum(int(r.get("losses") or 0) for r in rs)
                               + sum(r["status"] != "finished" for r in rs)))
         lines.append(f"| {d} | {k} | " + " | ".join(ates) + " | " + " | ".join(drifts)
