@@ -8,7 +8,7 @@ configs/experiments/precision_sweep.yaml are rendered (cached in OUT/datasets). 
 and round the runs alternate (DSO C++, ours dso, ours flownorm, ours flownorm in
 ``system.mode=realtime``; each round starts one run later in that list), so a change of
 machine load hits every method alike. Every run is its own child process, so the max RSS
-(``os.wait4``: that child's own) and the wall time include start-up:
+(GNU time's ``%M`` of that child, see ``run_child``) and the wall time include start-up:
 
 * wall ms / input frame: the child's wall time / frames given (ours includes Python start,
   imports and loading cached numba code, about 2–4 s; DSO's includes reading the images);

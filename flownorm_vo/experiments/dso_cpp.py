@@ -24,8 +24,8 @@ in the run folder and score like with like (reference.md §3.6–3.7):
   system DSO threw away, and result.txt holds only the last system's keyframes too.
 
 Both are scored exactly like our runs (:func:`~flownorm_vo.evaluation.metrics.score_trajectory`).
-The child's wall time and max RSS (``os.wait4``) go into summary.json, with the ms per frame
-DSO prints itself.
+The child's wall time and max RSS (GNU time's, see :func:`run_child`) go into
+summary.json, with the ms per frame DSO prints itself.
 
 TUM-MonoVO folders (and our rendered sequences) are passed with their own camera.txt,
 pcalib.txt and vignette.png, so DSO undistorts them itself. Other layouts (ICL-NUIM,
@@ -230,17 +230,25 @@ def parse_dso_stdout(text: str, source: str | Path = "dso_stdout.txt") -> DsoLog
     return DsoLog(np.asarray(ids, np.int64), T_all, resets, lost, dropped, ms)
 
 
+GNU_TIME = Path("/usr/bin/time")
+
+
 def run_child(args: list[str], cwd: Path, stdout_path: Path, stderr_path: Path,
               timeout_s: float) -> tuple[int | None, float, float]:
     """Run ``args`` with output to files; (exit code or None on timeout, wall s, max RSS MB).
 
-    Why os.wait4: it returns this child's own resource usage, so the max RSS is the
-    child's and not the largest of every child this process ever waited for
-    (RUSAGE_CHILDREN).
+    Max RSS: GNU time's ``%M`` of the command when /usr/bin/time exists. Why not this
+    process's ``os.wait4`` rusage alone: on Linux a child's ru_maxrss includes the memory it
+    inherited at fork, i.e. this (large, numpy/numba-loaded) process's resident set, so a
+    small binary would be reported at our size; GNU time forks the command from a process of
+    about 1 MB. Without /usr/bin/time the wait4 figure is returned (an upper bound).
     """
+    rss_file = stdout_path.with_name(stdout_path.name + ".maxrss")
+    cmd = ([str(GNU_TIME), "-f", "%M", "-o", str(rss_file), *args] if GNU_TIME.is_file()
+           else list(args))
     with open(stdout_path, "wb") as out, open(stderr_path, "wb") as err:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(args, cwd=cwd, stdout=out, stderr=err)
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=out, stderr=err, start_new_session=True)
         rc: int | None = None
         while True:
             pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
@@ -249,14 +257,19 @@ def run_child(args: list[str], cwd: Path, stdout_path: Path, stderr_path: Path,
                 proc.returncode = rc
                 break
             if time.perf_counter() - t0 > timeout_s:
-                proc.send_signal(signal.SIGKILL)
+                os.killpg(proc.pid, signal.SIGKILL)  # time and the command it runs
                 _, status, usage = os.wait4(proc.pid, 0)
                 proc.returncode = -9
-                rc = None
                 break
             time.sleep(0.02)
         wall = time.perf_counter() - t0
-    return rc, wall, usage.ru_maxrss / 1024.0  # Linux: kilobytes
+    rss_mb = usage.ru_maxrss / 1024.0  # Linux: kilobytes
+    if rss_file.is_file():
+        lines = rss_file.read_text().split()
+        if lines and lines[-1].isdigit():
+            rss_mb = int(lines[-1]) / 1024.0
+        rss_file.unlink()
+    return rc, wall, rss_mb
 
 
 def frame_trajectory(log: DsoLog, times_path: Path, src: Path) -> Trajectory:
