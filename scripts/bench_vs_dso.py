@@ -12,7 +12,11 @@ machine load hits every method alike. Every run is its own child process, so the
 
 * wall ms / input frame: the child's wall time / frames given (ours includes Python start,
   imports and loading cached numba code, about 2–4 s; DSO's includes reading the images);
-* loop ms / frame: ours 1000 / summary.json ``fps`` (the frame loop only), DSO C++ the
+* CPU ms / input frame: the child's user + system CPU time (GNU time) / frames given, all
+  its threads together: on a loaded machine the fairer speed comparison, since the wall
+  time then mostly measures waiting for a core;
+* loop ms / frame (not comparable between the two, so no ratio): ours 1000 /
+  summary.json ``fps`` (wall clock of the frame loop only), DSO C++ the
   "ms per frame (single core)" it prints itself: the process's CPU time (clock(), all its
   threads) over its frame loop, the only loop figure it gives in this mode (its "multi
   core" one prints inf with playbackSpeed=0);
@@ -69,8 +73,7 @@ def run_dso(binary: Path, seq: Path, out: Path, timeout_s: float) -> dict[str, A
     n = _n_images(seq)
     files = write_skipped_sequence(seq, np.arange(n), out / "sequence")
     args, _ = dso_arguments(str(binary), files, {"preset": 0})
-    rc, wall, rss = run_child(args, out, out / "dso_stdout.txt", out / "dso_stderr.txt",
-                              timeout_s)
+    child = run_child(args, out, out / "dso_stdout.txt", out / "dso_stderr.txt", timeout_s)
     log = parse_dso_stdout((out / "dso_stdout.txt").read_text(errors="replace"),
                            out / "dso_stdout.txt")
     frames = frame_trajectory(log, out / "sequence" / "times.txt", out / "dso_stdout.txt")
@@ -79,7 +82,8 @@ def run_dso(binary: Path, seq: Path, out: Path, timeout_s: float) -> dict[str, A
         gt = read_tum(seq / "groundtruth.txt")
         ate = float(score_trajectory(frames, gt, Config().evaluation).get("ate_percent",
                                                                           math.nan))
-    return {"rc": rc, "frames": n, "wall_s": wall, "max_rss_mb": rss,
+    return {"rc": child.rc, "frames": n, "wall_s": child.wall_s,
+            "max_rss_mb": child.max_rss_mb, "cpu_s": child.cpu_s,
             "loop_ms": log.ms_per_frame.get("single", math.nan), "track_ms": math.nan,
             "ate_percent": ate, "losses": log.losses, "tracked": len(frames)}
 
@@ -93,11 +97,12 @@ def run_ours(method: str, seq: Path, out: Path, timeout_s: float,
     args = [sys.executable, "-m", "flownorm_vo.cli", "run", str(seq), "--out", str(out),
             "--no-progress", *[a for s in sets for a in ("--set", s)]]
     out.mkdir(parents=True, exist_ok=True)
-    rc, wall, rss = run_child(args, out, out / "stdout.txt", out / "stderr.txt", timeout_s)
+    child = run_child(args, out, out / "stdout.txt", out / "stderr.txt", timeout_s)
     summary = json.loads((out / "summary.json").read_text()) if (
         out / "summary.json").is_file() else {}
     fps = summary.get("fps") or math.nan
-    return {"rc": rc, "frames": _n_images(seq), "wall_s": wall, "max_rss_mb": rss,
+    return {"rc": child.rc, "frames": _n_images(seq), "wall_s": child.wall_s,
+            "max_rss_mb": child.max_rss_mb, "cpu_s": child.cpu_s,
             "loop_ms": 1e3 / fps if fps and fps > 0 else math.nan,
             "track_ms": (summary.get("timing_ms_per_frame") or {}).get("track", math.nan),
             "ate_percent": (summary.get("metrics") or {}).get("ate_percent", math.nan),
@@ -172,36 +177,38 @@ def main() -> None:
     print(f"load average {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f} at the end\n")
     ref = {(r["sequence"], r["round"]): r for r in results if r["run"] == "dso-cpp"}
     print("| sequence | run | exit | frames (tracked) | wall s | wall ms / input frame | "
-          "loop ms / frame | tracking ms / frame | max RSS MB | ATE % | losses | wall ÷ DSO | "
-          "RSS ÷ DSO | ATE ÷ DSO |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "CPU ms / input frame | loop ms / frame | tracking ms / frame | max RSS MB | ATE % | "
+          "losses | wall ÷ DSO | CPU ÷ DSO | RSS ÷ DSO | ATE ÷ DSO |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     ratios: dict[str, dict[str, list[float]]] = {}
     for r in results:
         d = ref.get((r["sequence"], r["round"]), {})
         wall_ms = 1e3 * r["wall_s"] / max(r["frames"], 1)
         rw = _ratio(wall_ms, 1e3 * d["wall_s"] / max(d["frames"], 1)) if d else math.nan
+        cpu_ms = 1e3 * r["cpu_s"] / max(r["frames"], 1)
+        rc_ = _ratio(cpu_ms, 1e3 * d["cpu_s"] / max(d["frames"], 1)) if d else math.nan
         rr = _ratio(r["max_rss_mb"], d.get("max_rss_mb"))
         ra = _ratio(r["ate_percent"], d.get("ate_percent"))
         if r["run"] != "dso-cpp":
-            q = ratios.setdefault(r["run"], {"wall": [], "rss": [], "ate": [], "loop": []})
+            q = ratios.setdefault(r["run"], {"wall": [], "cpu": [], "rss": [], "ate": []})
             q["wall"].append(rw)
+            q["cpu"].append(rc_)
             q["rss"].append(rr)
             q["ate"].append(ra)
-            q["loop"].append(_ratio(r["loop_ms"], d.get("loop_ms")))
         status = "ok" if r["rc"] == 0 else ("timeout" if r["rc"] is None else str(r["rc"]))
         print(f"| {r['sequence']} | {LABELS[r['run']]} | {status} | {r['frames']} "
               f"({r['tracked']}) | {r['wall_s']:.1f} | "
-              f"{wall_ms:.1f} | {_f(r['loop_ms'])} | {_f(r['track_ms'])} | "
+              f"{wall_ms:.1f} | {_f(cpu_ms)} | {_f(r['loop_ms'])} | {_f(r['track_ms'])} | "
               f"{_f(r['max_rss_mb'], 0)} | {_f(r['ate_percent'], 3)} | {r['losses']} | "
-              f"{_f(rw, 2)} | {_f(rr, 2)} | {_f(ra, 2)} |")
+              f"{_f(rw, 2)} | {_f(rc_, 2)} | {_f(rr, 2)} | {_f(ra, 2)} |")
     if ratios:
         print("\nmedian ratio ours / DSO C++ over sequences and rounds:\n")
-        print("| run | wall ms / input frame | loop ms / frame | max RSS | ATE |")
+        print("| run | wall ms / input frame | CPU ms / input frame | max RSS | ATE |")
         print("|---|---:|---:|---:|---:|")
         for run, q in ratios.items():
             med = {k: statistics.median([v for v in vs if math.isfinite(v)] or [math.nan])
                    for k, vs in q.items()}
-            print(f"| {LABELS[run]} | {_f(med['wall'], 2)} | {_f(med['loop'], 2)} | "
+            print(f"| {LABELS[run]} | {_f(med['wall'], 2)} | {_f(med['cpu'], 2)} | "
                   f"{_f(med['rss'], 2)} | {_f(med['ate'], 2)} |")
     if args.json:
         args.json.write_text(json.dumps({"load_start": load0, "load_end": load1,

@@ -252,3 +252,4 @@ def test_bench_vs_dso_reports_the_dso_run(tmp_path: Path) -> None:
     assert "load average" in proc.stdout
     (run,) = json.loads((tmp_path / "b.json").read_text())["runs"]
     assert run["ate_percent"] < 1e-5 and run["loop_ms"] == 12.5 and run["max_rss_mb"] > 1
+    assert run["cpu_s"] > 0

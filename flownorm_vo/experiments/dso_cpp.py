@@ -155,6 +155,17 @@ _MS_RE = re.compile(r"^([0-9.]+)ms per frame \((single|multi) core\)")
 
 
 @dataclass
+class ChildRun:
+    """A finished child process: exit code (None: killed at the timeout), wall seconds, max
+    RSS in MB and CPU seconds (user + system; NaN without /usr/bin/time)."""
+
+    rc: int | None
+    wall_s: float
+    max_rss_mb: float
+    cpu_s: float
+
+
+@dataclass
 class DsoLog:
     """What dso_dataset printed: per-frame poses of its last system, resets, LOST, timing.
 
@@ -234,8 +245,8 @@ GNU_TIME = Path("/usr/bin/time")
 
 
 def run_child(args: list[str], cwd: Path, stdout_path: Path, stderr_path: Path,
-              timeout_s: float) -> tuple[int | None, float, float]:
-    """Run ``args`` with output to files; (exit code or None on timeout, wall s, max RSS MB).
+              timeout_s: float) -> ChildRun:
+    """Run ``args`` with output to files; its exit code, wall time, max RSS and CPU time.
 
     Max RSS: GNU time's ``%M`` of the command when /usr/bin/time exists. Why not this
     process's ``os.wait4`` rusage alone: on Linux a child's ru_maxrss includes the memory it
@@ -244,7 +255,7 @@ def run_child(args: list[str], cwd: Path, stdout_path: Path, stderr_path: Path,
     about 1 MB. Without /usr/bin/time the wait4 figure is returned (an upper bound).
     """
     rss_file = stdout_path.with_name(stdout_path.name + ".maxrss")
-    cmd = ([str(GNU_TIME), "-f", "%M", "-o", str(rss_file), *args] if GNU_TIME.is_file()
+    cmd = ([str(GNU_TIME), "-f", "%M %U %S", "-o", str(rss_file), *args] if GNU_TIME.is_file()
            else list(args))
     with open(stdout_path, "wb") as out, open(stderr_path, "wb") as err:
         t0 = time.perf_counter()
@@ -264,12 +275,13 @@ def run_child(args: list[str], cwd: Path, stdout_path: Path, stderr_path: Path,
             time.sleep(0.02)
         wall = time.perf_counter() - t0
     rss_mb = usage.ru_maxrss / 1024.0  # Linux: kilobytes
+    cpu_s = float("nan")
     if rss_file.is_file():
-        lines = rss_file.read_text().split()
-        if lines and lines[-1].isdigit():
-            rss_mb = int(lines[-1]) / 1024.0
+        last = (rss_file.read_text().strip().splitlines() or [""])[-1].split()
+        if len(last) == 3 and last[0].isdigit():
+            rss_mb, cpu_s = int(last[0]) / 1024.0, float(last[1]) + float(last[2])
         rss_file.unlink()
-    return rc, wall, rss_mb
+    return ChildRun(rc, wall, rss_mb, cpu_s)
 
 
 def frame_trajectory(log: DsoLog, times_path: Path, src: Path) -> Trajectory:
@@ -337,8 +349,9 @@ def run_dso_cpp(task: RunTask) -> dict[str, Any]:
     if result.exists():
         result.unlink()
     stdout_path, stderr_path = out / "dso_stdout.txt", out / "dso_stderr.txt"
-    rc, wall, rss_mb = run_child(args, out, stdout_path, stderr_path,
-                                 float(settings.get("timeout_s", 3600.0)))
+    child = run_child(args, out, stdout_path, stderr_path,
+                      float(settings.get("timeout_s", 3600.0)))
+    rc, wall = child.rc, child.wall_s
     stdout = stdout_path.read_text(errors="replace")
     stderr = stderr_path.read_text(errors="replace")
     if not result.is_file() or result.stat().st_size == 0:
@@ -357,7 +370,8 @@ def run_dso_cpp(task: RunTask) -> dict[str, Any]:
         "resets": [{"frame": int(f), "reason": "dso reset"} for f in log.reset_after],
         "poses_dropped_by_resets": log.dropped_before_reset,
         "fps": n_frames / wall if wall > 0 else None, "wall_time_s": wall,
-        "wall_ms_per_frame": 1e3 * wall / max(n_frames, 1), "max_rss_mb": rss_mb,
+        "wall_ms_per_frame": 1e3 * wall / max(n_frames, 1), "max_rss_mb": child.max_rss_mb,
+        "cpu_s": child.cpu_s,
         "dso_ms_per_frame": log.ms_per_frame, "method": "dso-cpp", "dso_mode": mode,
         "command": " ".join(args),
     }
