@@ -123,6 +123,8 @@ mapping:
   ba_huber: 9.0
   ba_affine_prior_a: 100000000.0
   ba_affine_prior_b: 100000.0
+  ba_exposure_prior_a: 1000000000000.0
+  ba_exposure_prior_b: 100000000.0
   ba_min_good: 1
   ba_lambda: 0.01
   ba_marginalize: true

@@ -138,6 +138,14 @@ class MappingConfig:
     ba_huber: float = option(9.0, "Huber threshold of the BA residuals (intensity)", low=0.0)
     ba_affine_prior_a: float = option(1e8, "prior weight pulling each keyframe's A", low=0.0)
     ba_affine_prior_b: float = option(1e5, "prior weight pulling each keyframe's B", low=0.0)
+    ba_exposure_prior_a: float = option(
+        1e12, "with known exposures: prior weight pulling each keyframe's A to log(t/t0) "
+        "(DSO affineOptModeA)", low=0.0
+    )
+    ba_exposure_prior_b: float = option(
+        1e8, "with known exposures: prior weight pulling each keyframe's B to 0 (DSO "
+        "affineOptModeB)", low=0.0
+    )
     ba_min_good: int = option(1, "fewest good residuals a point needs to stay", low=0)
     ba_lambda: float = option(1e-2, "starting LM damping of the BA", low=0.0)
     ba_marginalize: bool = option(

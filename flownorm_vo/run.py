@@ -82,6 +82,7 @@ def run_sequence(
     system = System(cfg, ds.K, ds.width, ds.height, flow_source=flow_source, sinks=group,
                     external_flow=oracle is not None)
     system.visuals = any(type(sk).__name__ == "RerunSink" for sk in sinks)
+    system.photometric_linear = ds.photometric_mode != "none"
     group.on_start({
         "dataset": str(path), "layout": ds.layout, "frames_total": len(ds),
         "width": ds.width, "height": ds.height, "K": np.asarray(ds.K).tolist(),

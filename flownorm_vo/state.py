@@ -57,6 +57,9 @@ class Keyframe:
     affine: np.ndarray  # absolute (A, B)
     immature: ImmaturePoints
     active: ActivePoints = field(default_factory=ActivePoints.empty)
+    #: (A, B) the BA pulls towards when exposures are known: (log t/t₀, 0) with t₀ the
+    #: exposure of the map's first keyframe (DSO's photometric mode 0); None: the tracked one
+    affine_prior: np.ndarray | None = None
 
     def release(self) -> None:
         """Drop the image data of a keyframe that left the window (memory stays flat)."""

@@ -279,6 +279,29 @@ def test_window_ba_writes_back_and_drops_outliers() -> None:
     assert set(ba.energy_th) == {kf.frame_index for kf in kfs}
 
 
+def test_window_ba_pins_brightness_to_the_exposure_prior() -> None:
+    """Known exposures (``Keyframe.affine_prior``): the BA pulls every keyframe's (A, B) to
+    (log t/t₀, 0) with DSO's stiff weights, whatever the tracker handed it; without them
+    the tracked values stay the prior means (weak weights)."""
+    true_aff = np.array([[0.0, 0.0], [0.2, 0.0], [-0.15, 0.0]])
+    drifted = np.array([[0.0, 0.0], [0.35, -12.0], [-0.4, 20.0]])  # tracker drift along A/B
+    out = {}
+    for with_prior in (True, False):
+        kfs = make_window(np.random.default_rng(11), F=3, n_per=40)
+        for f, kf in enumerate(kfs):
+            img = np.exp(true_aff[f, 0]) * kf.pyramid.images[0]  # exposure t_f/t_0
+            kf.pyramid = Pyramid(np.ascontiguousarray(img, np.float32), K)
+            kf.affine = drifted[f].copy()
+            kf.affine_prior = true_aff[f].copy() if with_prior else None
+        ba = WindowBA(SimpleNamespace(), K)
+        assert ba.affine_weights(kfs) == ((1e12, 1e8) if with_prior else (1e8, 1e5))
+        ba.optimize(kfs)
+        out[with_prior] = np.stack([kf.affine for kf in kfs])
+    np.testing.assert_allclose(out[True], true_aff, atol=1e-3)
+    # tracked values as prior means: the drift is not undone
+    assert np.abs(out[False] - true_aff)[:, 1].max() > 5.0
+
+
 def test_host_patterns_flag_border_points() -> None:
     kfs = make_window(np.random.default_rng(10), F=1, n_per=3)
     _c, w, valid = host_patterns(kfs[0].pyramid, np.array([1.0, 50.0]), np.array([50.0, 50.0]))

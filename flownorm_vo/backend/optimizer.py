@@ -30,6 +30,7 @@ before the mapper removes them.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -287,7 +288,9 @@ class WindowBA:
     """The mapper's bundle adjustment: bookkeeping across keyframes + one call per keyframe.
 
     Keeps per keyframe (by ``frame_index``) its outlier threshold and the affine prior mean
-    (the tracked (A, B) when it first entered the BA), and the marginalisation prior
+    (the keyframe's ``affine_prior`` — (log t/t₀, 0) from known exposures, DSO's
+    photometric mode — else the tracked (A, B) when it first entered the BA), and the
+    marginalisation prior
     (:class:`.marginalize.MarginalPrior`) that keyframes leaving the window fold into
     (:meth:`marginalize_frame`, when ``settings.marginalize``).
     """
@@ -304,6 +307,20 @@ class WindowBA:
         # the last optimised problem (frame ids, problem, surviving points): the next
         # marginalisation reuses its host patterns and stacked images when nothing changed
         self._last_problem: tuple[list[int], WindowProblem, np.ndarray] | None = None
+
+    @staticmethod
+    def _prior_mean(kf: Any) -> np.ndarray:
+        """Where the BA pulls a keyframe's (A, B): its exposure prior, else its tracked value."""
+        p = getattr(kf, "affine_prior", None)
+        return np.array(kf.affine if p is None else p, np.float64)
+
+    def affine_weights(self, frames: list[Any]) -> tuple[float, float]:
+        """Affine prior weights for a window of ``frames``: DSO's stiff exposure prior
+        (``exposure_prior_a/b``) when every frame has one, else the tracked-value weights."""
+        s = self.settings
+        if frames and all(getattr(kf, "affine_prior", None) is not None for kf in frames):
+            return s.exposure_prior_a, s.exposure_prior_b
+        return s.affine_prior_a, s.affine_prior_b
 
     def _problem_for(self, frames: list[Any]) -> WindowProblem:
         """The window problem of ``frames`` at their current state: the cached one of the
@@ -325,7 +342,7 @@ class WindowBA:
             if ok:
                 return sub
         th = np.array([self.energy_th[i] for i in ids])
-        aff_prior = np.stack([self.aff_prior.get(kf.frame_index, np.asarray(kf.affine))
+        aff_prior = np.stack([self.aff_prior.get(kf.frame_index, self._prior_mean(kf))
                               for kf in frames]).astype(np.float64)
         prob, _ = build_window(frames, self.K, th, aff_prior)
         return prob
@@ -355,7 +372,7 @@ class WindowBA:
                 prob.aff[slot] = self.prior.aff0[k]
         self.prior = marginalize_into_prior(
             self.prior, prob, ids, ids.index(victim.frame_index), s.huber, s.marg_weight,
-            (s.affine_prior_a, s.affine_prior_b), s.marg_other_residuals)
+            self.affine_weights(frames), s.marg_other_residuals)
         self.last_marg_ms = 1e3 * (time.perf_counter() - t0)
         log.debug("marginalised keyframe %d: prior on %d frames, %.1f ms",
                   victim.frame_index, self.prior.n_frames, self.last_marg_ms)
@@ -391,7 +408,7 @@ class WindowBA:
                                    active=kf.active.subset(sel[kf.frame_index]))
                    for kf in frames]
         th = np.array([self.energy_th[i] for i in ids])
-        aff_prior = np.stack([self.aff_prior.get(kf.frame_index, np.asarray(kf.affine))
+        aff_prior = np.stack([self.aff_prior.get(kf.frame_index, self._prior_mean(kf))
                               for kf in frames]).astype(np.float64)
         prob, kept = build_window(proxies, self.K, th, aff_prior)
         if s.fej and self.prior.n_frames:
@@ -419,9 +436,10 @@ class WindowBA:
         if len(window) < 2 or sum(len(kf.active) for kf in window) == 0:
             return None
         t0 = time.perf_counter()
-        s = self.settings
+        w_a, w_b = self.affine_weights(window)
+        s = dataclasses.replace(self.settings, affine_prior_a=w_a, affine_prior_b=w_b)
         for kf in window:
-            self.aff_prior.setdefault(kf.frame_index, np.asarray(kf.affine, np.float64).copy())
+            self.aff_prior.setdefault(kf.frame_index, self._prior_mean(kf))
         fresh = [f for f, kf in enumerate(window) if kf.frame_index not in self.energy_th]
         th = np.array([self.energy_th.get(kf.frame_index, 0.0) for kf in window])
         th[fresh] = 8.0 * 8.0 * 8.0

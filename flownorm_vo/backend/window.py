@@ -32,7 +32,10 @@ class BASettings:
 
     Proposed ``MappingConfig`` keys (same names): ``bundle_adjustment`` (bool),
     ``ba_iterations`` (DSO maxOptIterations 6), ``ba_huber`` (9), ``ba_affine_prior_a`` /
-    ``ba_affine_prior_b`` (weights pulling (A, B) to their tracked values), ``ba_min_good``
+    ``ba_affine_prior_b`` (weights pulling (A, B) to their tracked values),
+    ``ba_exposure_prior_a`` / ``ba_exposure_prior_b`` (used instead when every keyframe of
+    the window has an exposure prior ``Keyframe.affine_prior`` — (log t/t₀, 0) — DSO's
+    affineOptModeA/B 1e12 / 1e8 of photometric mode 0), ``ba_min_good``
     (points with fewer IN residuals are dropped), ``ba_lambda`` (initial LM λ).
 
     Marginalisation (:mod:`.marginalize`): ``ba_marginalize`` (bool, True: keyframes leaving
@@ -57,6 +60,8 @@ class BASettings:
     huber: float = 9.0
     affine_prior_a: float = 1e8
     affine_prior_b: float = 1e5
+    exposure_prior_a: float = 1e12
+    exposure_prior_b: float = 1e8
     min_good: int = 1
     lambda_init: float = 1e-2
     scale_gauge: bool = True
@@ -84,6 +89,8 @@ class BASettings:
             huber=float(getattr(cfg, "ba_huber", d.huber)),
             affine_prior_a=float(getattr(cfg, "ba_affine_prior_a", d.affine_prior_a)),
             affine_prior_b=float(getattr(cfg, "ba_affine_prior_b", d.affine_prior_b)),
+            exposure_prior_a=float(getattr(cfg, "ba_exposure_prior_a", d.exposure_prior_a)),
+            exposure_prior_b=float(getattr(cfg, "ba_exposure_prior_b", d.exposure_prior_b)),
             min_good=int(getattr(cfg, "ba_min_good", d.min_good)),
             lambda_init=float(getattr(cfg, "ba_lambda", d.lambda_init)),
             marginalize=bool(getattr(cfg, "ba_marginalize", d.marginalize)),
