@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from flownorm_vo.backend.mapper import Mapper, MappingJob, MappingThread
+from flownorm_vo.backend.mapper import Mapper, MappingJob, MappingThread, scale_drift_summary
 from flownorm_vo.config import Config
 from flownorm_vo.features import make_feature_extractor
 from flownorm_vo.features.pyramid import FeaturePyramidCache
@@ -407,6 +407,7 @@ class System:
         self.sink.close(status, error)
         return {
             "keyframes": len(self.keyframes_all),
+            "scale_drift": scale_drift_summary(self.mapper.depth_ratios),
             "losses": self.losses,
             "init_failures": self.init_failures,
             "flow_late": self.flow_late,

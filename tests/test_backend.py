@@ -324,3 +324,22 @@ def test_vo_with_ba_beats_vo_without_on_rendered_sequence(tmp_path: Path) -> Non
         summary = run_sequence(seq, cfg, tmp_path / f"out_{ba}", progress=False)
         ate[ba] = summary["metrics"]["ate_percent"]
     assert ate[True] < 0.7 * ate[False], ate
+
+
+def test_window_ba_reports_the_scale_change_it_makes() -> None:
+    """``OptimizeResult.depth_ratio`` is the median depth after / before of the surviving
+    points: ~1 when the window's depths were right, and it follows a BA that rescales
+    them; ``scale_drift_summary`` multiplies the per-keyframe ratios."""
+    from flownorm_vo.backend.mapper import scale_drift_summary
+
+    kfs = make_window(np.random.default_rng(12), F=3, n_per=40)
+    res = WindowBA(SimpleNamespace(), K).optimize(kfs)
+    assert res is not None and abs(res.depth_ratio - 1.0) < 0.01
+    kfs = make_window(np.random.default_rng(12), F=3, n_per=40)
+    for kf in kfs:  # the idepths of the window's points are at 80 %
+        kf.active.idepth = kf.active.idepth * 0.8
+    res = WindowBA(SimpleNamespace(ba_iterations=20), K).optimize(kfs)
+    assert res is not None and res.depth_ratio < 0.9  # depths shrank back towards truth
+    s = scale_drift_summary([(10, 1.0), (20, 0.5), (30, 1.5)])
+    assert s["per_keyframe"][-1] == [30, 1.5, 0.75]
+    assert (s["cumulative_min"], s["cumulative_max"], s["largest_step"]) == (0.5, 1.0, 2.0)

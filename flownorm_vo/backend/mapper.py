@@ -15,6 +15,7 @@ import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,28 @@ from flownorm_vo.frontend.pixel_selection import PixelSelector
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.geometry.transforms import reproject
 from flownorm_vo.state import ActivePoints, FrameShell, Keyframe
+
+
+def scale_drift_summary(depth_ratios: list[tuple[int, float]]) -> dict[str, Any]:
+    """Scale drift the window BAs made, for summary.json: per keyframe the ratio of the
+    window's depths after / before its BA and their running product (1 = no drift).
+
+    ``cumulative_min`` / ``cumulative_max`` bound the running product; ``largest_step``
+    is the ratio farthest from 1 (as max(r, 1/r)). The product runs over the whole run
+    (after a reset the map's scale is a new one anyway; ``losses`` says so).
+    """
+    if not depth_ratios:
+        return {"per_keyframe": [], "cumulative_min": 1.0, "cumulative_max": 1.0,
+                "largest_step": 1.0}
+    cum, rows = 1.0, []
+    lo = hi = 1.0
+    for kf, r in depth_ratios:
+        cum *= r
+        lo, hi = min(lo, cum), max(hi, cum)
+        rows.append([int(kf), round(float(r), 5), round(cum, 5)])
+    step = max(max(r, 1.0 / r) for _, r in depth_ratios if r > 0)
+    return {"per_keyframe": rows, "cumulative_min": lo, "cumulative_max": hi,
+            "largest_step": float(step)}
 
 
 class Mapper:
@@ -56,6 +79,8 @@ class Mapper:
         self.min_act_dist = 2.0
         self.map_points: list[np.ndarray] = []  # world points of keyframes that left
         self.ba: WindowBA | None = None
+        #: (newest keyframe index, BA depth ratio) per window optimisation: scale drift
+        self.depth_ratios: list[tuple[int, float]] = []
 
     # ---------------------------------------------------------------- queries
     def n_active(self) -> int:
@@ -267,7 +292,9 @@ class Mapper:
             return
         if self.ba is None:
             self.ba = WindowBA(self.cfg, self.K)
-        self.ba.optimize(self.window)
+        res = self.ba.optimize(self.window)
+        if res is not None:
+            self.depth_ratios.append((self.window[-1].frame_index, res.depth_ratio))
 
     def reset(self) -> list[Keyframe]:
         """Tracking was lost: move the window's active points to the map and empty the

@@ -220,6 +220,9 @@ class OptimizeResult:
     n_residuals: int
     removed: int = 0
     times_ms: dict[str, float] = field(default_factory=dict)
+    #: median over the surviving points of depth after / depth before: the scale change
+    #: this optimisation made (1 = none); the user-visible scale-drift signal
+    depth_ratio: float = 1.0
 
 
 def _rmse(lin: Linearization) -> float:
@@ -461,8 +464,12 @@ class WindowBA:
                 self.energy_th[window[f].frame_index] = float(prob.energy_th[f])
             lin = linearize(prob, s.huber, True,
                             affine_prior=(s.affine_prior_a, s.affine_prior_b))
+        d_before = prob.idepth.copy()
         res, lin = optimize_problem(prob, s, lin, term)
         drop = outlier_points(lin, prob.idepth, s.min_good)
+        ok = ~drop & (d_before > 0) & (prob.idepth > 0)
+        if ok.any():
+            res.depth_ratio = float(np.median(d_before[ok] / prob.idepth[ok]))
         res.removed = write_back(window, prob, kept, drop)
         self._last_problem = ([kf.frame_index for kf in window], prob, ~drop)
         live = {kf.frame_index for kf in window}
