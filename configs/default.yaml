@@ -116,6 +116,9 @@ keyframes:
   max_interval: 0
 mapping:
   max_keyframes: 7
+  min_keyframes: 5
+  min_points_remaining: 0.05
+  max_log_affine_in_window: 0.7
   immature_density: 1500
   point_density: 2000
   bundle_adjustment: true

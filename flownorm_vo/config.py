@@ -129,6 +129,18 @@ class MappingConfig:
     """Keyframe window and point management."""
 
     max_keyframes: int = option(7, "keyframes in the window (DSO maxFrames)", low=2)
+    min_keyframes: int = option(
+        5, "keyframes the points-remaining / brightness rules leave at least (DSO minFrames)",
+        low=2
+    )
+    min_points_remaining: float = option(
+        0.05, "a keyframe with fewer of its points still live (active + immature) than this "
+        "fraction leaves the window (DSO minPointsRemaining)", low=0.0, high=1.0
+    )
+    max_log_affine_in_window: float = option(
+        0.7, "a keyframe whose brightness |log exposure ratio| to the newest exceeds this "
+        "leaves the window (DSO maxLogAffFacInWindow)", low=0.0
+    )
     immature_density: int = option(1500, "immature points selected per new keyframe", low=10)
     point_density: int = option(2000, "active points wanted in the window", low=10)
     bundle_adjustment: bool = option(

@@ -60,6 +60,8 @@ class Keyframe:
     #: (A, B) the BA pulls towards when exposures are known: (log t/t₀, 0) with t₀ the
     #: exposure of the map's first keyframe (DSO's photometric mode 0); None: the tracked one
     affine_prior: np.ndarray | None = None
+    #: active points that left (marginalised or dropped): DSO's points-remaining rule
+    points_out: int = 0
 
     def release(self) -> None:
         """Drop the image data of a keyframe that left the window (memory stays flat)."""

@@ -199,6 +199,7 @@ class System:
         alpha = math.log(exposure / exp0) if exposure and exp0 else 0.0
         aff1 = np.array([alpha, 0.0])
         self._exposure0 = exp0
+        self.mapper.first_keyframe = i0
         kf0 = Keyframe(i0, t0s, pyr0, T_w_first, aff0, self.mapper.new_immature(pyr0),
                        affine_prior=self._exposure_prior(exp0))
         kf0.active.append(res.points[:, 0], res.points[:, 1], res.points[:, 2])

@@ -77,6 +77,7 @@ class Mapper:
         self.window: list[Keyframe] = []
         self.selector = PixelSelector(seed=seed)
         self.min_act_dist = 2.0
+        self.first_keyframe = -1  # frame index of the map's first keyframe (never by distance)
         self.map_points: list[np.ndarray] = []  # world points of keyframes that left
         self.ba: WindowBA | None = None
         #: (newest keyframe index, BA depth ratio) per window optimisation: scale drift
@@ -205,6 +206,10 @@ class Mapper:
                 activated += int(sel.size)
                 keep = np.ones(len(imm), bool)
                 keep[sel] = False
+                # DSO activatePointsMT: a candidate outside the newest keyframe is deleted
+                # (else its host keeps "live" points that no frame sees again and is never
+                # marginalised by the points-remaining rule)
+                keep[cand[~inside]] = False
             else:
                 keep = np.ones(len(imm), bool)
             keep &= ~removal_mask(imm)
@@ -245,30 +250,58 @@ class Mapper:
             a = kf.active
             to_map = gone if marg is None else marg[kf.frame_index]
             self.map_points.append(self._world(kf)[to_map])
+            kf.points_out += int(gone.sum())
             keep = ~gone
             kf.active = ActivePoints(a.u[keep], a.v[keep], a.idepth[keep])
             removed += int(gone.sum())
         return removed
 
     def add_keyframe(self, kf: Keyframe) -> list[Keyframe]:
-        """Insert a keyframe; return the keyframes that left the window."""
-        self.window.append(kf)
+        """Insert a keyframe; return the keyframes that left the window.
+
+        DSO's ``flagFramesForMarginalization`` (before the new keyframe goes in): every
+        keyframe with fewer than ``min_points_remaining`` of its points still live (active +
+        immature vs. those marginalised or dropped), or whose brightness is more than
+        ``max_log_affine_in_window`` off the newest's, leaves while more than
+        ``min_keyframes`` stay; then, while the window would exceed ``max_keyframes``, the
+        one with the largest distance score (:meth:`_choose_marginalized`).
+        """
+        cfg = self.cfg
         gone: list[Keyframe] = []
-        while len(self.window) > self.cfg.max_keyframes:
-            victim = self._choose_marginalized()
-            if self.ba is not None:  # fold it into the BA's prior
-                self.ba.marginalize_frame(self.window, victim)
-            self.window.remove(victim)
-            gone.append(victim)
-            self.map_points.append(self._world(victim))
+        if self.window:
+            latest = self.window[-1]
+            flagged = [
+                k for k in self.window
+                if (len(k.active) + len(k.immature) < cfg.min_points_remaining
+                    * (len(k.active) + len(k.immature) + k.points_out))
+                or abs(float(k.affine[0] - latest.affine[0])) > cfg.max_log_affine_in_window
+            ]
+            for victim in flagged:
+                if len(self.window) <= cfg.min_keyframes:
+                    break
+                self._marginalize(victim, gone)
+        self.window.append(kf)
+        while len(self.window) > cfg.max_keyframes:
+            self._marginalize(self._choose_marginalized(), gone)
         return gone
 
+    def _marginalize(self, victim: Keyframe, gone: list[Keyframe]) -> None:
+        if self.ba is not None:  # fold it into the BA's prior
+            self.ba.marginalize_frame(self.window, victim)
+        self.window.remove(victim)
+        gone.append(victim)
+        self.map_points.append(self._world(victim))
+
     def _choose_marginalized(self) -> Keyframe:
-        """DSO's distance score: far from the newest keyframe, close to the others."""
+        """DSO's distance score: far from the newest keyframe, close to the others. The
+        map's first keyframe is never chosen (DSO: ``frameID == 0``); only the points rule
+        removes it."""
         newest = self.window[-1]
         pos = [kf.T_world_cam[:3, 3] for kf in self.window]
         best, best_score = self.window[0], -math.inf
         for i, kf in enumerate(self.window[:-1]):
+            if kf.frame_index == self.first_keyframe and len(self.window) > 2:
+                continue
             d_new = float(np.linalg.norm(pos[i] - newest.T_world_cam[:3, 3]))
             s = sum(
                 1.0 / (float(np.linalg.norm(pos[i] - pos[j])) + 1e-5)
@@ -292,7 +325,10 @@ class Mapper:
             return
         if self.ba is None:
             self.ba = WindowBA(self.cfg, self.K)
+        n_before = [len(kf.active) for kf in self.window]
         res = self.ba.optimize(self.window)
+        for kf, n in zip(self.window, n_before, strict=True):
+            kf.points_out += max(n - len(kf.active), 0)  # dropped by the BA
         if res is not None:
             self.depth_ratios.append((self.window[-1].frame_index, res.depth_ratio))
 

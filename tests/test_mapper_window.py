@@ -1,0 +1,63 @@
+"""Which keyframes leave the window (DSO ``flagFramesForMarginalization``): the
+points-remaining and brightness rules, and the distance score that spares the first one."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from flownorm_vo.backend.mapper import Mapper
+from flownorm_vo.config import MappingConfig
+from flownorm_vo.state import ActivePoints
+
+K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+
+
+def _kf(index: int, x: float, live: int, out: int, a: float = 0.0) -> SimpleNamespace:
+    T = np.eye(4)
+    T[0, 3] = x
+    n = np.arange(live, dtype=np.float64)
+    return SimpleNamespace(frame_index=index, T_world_cam=T, affine=np.array([a, 0.0]),
+                           active=ActivePoints(n + 10, n + 10, np.ones(live)),
+                           immature=[], points_out=out)
+
+
+def _mapper(window: list) -> Mapper:
+    m = Mapper(MappingConfig(), K, 160, 120, seed=0)
+    m.window = list(window)
+    m.first_keyframe = window[0].frame_index
+    return m
+
+
+def test_keyframes_without_live_points_leave_before_the_window_is_full() -> None:
+    # 6 keyframes (max 7): #10 has lost all its points, #20 keeps 3 % — both below 5 %
+    win = [_kf(0, 0.0, 200, 50), _kf(10, 0.1, 0, 400), _kf(20, 0.2, 10, 300),
+           _kf(30, 0.3, 300, 10), _kf(40, 0.4, 300, 0), _kf(50, 0.5, 300, 0)]
+    m = _mapper(win)
+    gone = m.add_keyframe(_kf(60, 0.6, 0, 0))
+    # both flagged, but the rule leaves min_keyframes (5): only the first one goes
+    assert [k.frame_index for k in gone] == [10]
+    assert [k.frame_index for k in m.window] == [0, 20, 30, 40, 50, 60]
+    gone = _mapper(win[:1] + win[2:] + [_kf(55, 0.55, 300, 0)]).add_keyframe(_kf(60, 0.6, 0, 0))
+    assert [k.frame_index for k in gone] == [20]  # with 6 others, #20 goes too
+
+
+def test_keyframes_far_off_in_brightness_leave() -> None:
+    win = [_kf(0, 0.0, 200, 0), _kf(10, 0.1, 300, 0, a=-0.9), _kf(20, 0.2, 300, 0),
+           _kf(30, 0.3, 300, 0), _kf(40, 0.4, 300, 0), _kf(50, 0.5, 300, 0, a=0.1)]
+    gone = _mapper(win).add_keyframe(_kf(60, 0.6, 0, 0))
+    assert [k.frame_index for k in gone] == [10]  # |−0.9 − 0.1| > 0.7
+
+
+def test_distance_score_never_picks_the_first_keyframe() -> None:
+    # the first keyframe is the farthest from the newest and has a close neighbour: by the
+    # score alone it would go; DSO never marginalises frameID 0 that way
+    win = [_kf(0, -3.0, 300, 0), _kf(10, -2.98, 300, 0)] + [
+        _kf(10 * i, 0.5 * (i - 2), 300, 0) for i in range(2, 7)]
+    m = _mapper(win)
+    assert m._choose_marginalized().frame_index == 10
+    m.first_keyframe = -1  # not the map's first: then the score picks it
+    assert m._choose_marginalized().frame_index == 0
+    gone = _mapper(win).add_keyframe(_kf(70, 0.4, 0, 0))
+    assert len(gone) == 1 and gone[0].frame_index != 0
