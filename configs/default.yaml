@@ -121,6 +121,8 @@ mapping:
   max_log_affine_in_window: 0.7
   immature_density: 1500
   point_density: 2000
+  activation_gn_iterations: 0
+  activation_min_idepth_h: 0.0
   bundle_adjustment: true
   ba_iterations: 6
   ba_huber: 9.0

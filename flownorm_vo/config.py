@@ -143,6 +143,15 @@ class MappingConfig:
     )
     immature_density: int = option(1500, "immature points selected per new keyframe", low=10)
     point_density: int = option(2000, "active points wanted in the window", low=10)
+    activation_gn_iterations: int = option(
+        0, "Gauss-Newton steps on a candidate's inverse depth over the window before it is "
+        "activated (DSO GNItsOnPointActivation: 3); 0: activate at the immature estimate "
+        "(docs/precision.md, finding 3)", low=0
+    )
+    activation_min_idepth_h: float = option(
+        0.0, "with activation_gn_iterations: inverse-depth Hessian a candidate needs to be "
+        "activated, weaker ones stay immature (DSO minIdepthH_act: 100)", low=0.0
+    )
     bundle_adjustment: bool = option(
         True, "windowed photometric bundle adjustment on every new keyframe"
     )

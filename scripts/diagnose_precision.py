@@ -45,13 +45,18 @@ def _percentiles(x: np.ndarray) -> dict[str, float]:
             "mad": float(np.median(np.abs(x - q[1])))}
 
 
-def _ate(est_pos: np.ndarray, gt_pos: np.ndarray) -> tuple[float, float]:
-    """Sim(3) ATE RMSE (m) and scale s (gt ≈ s·R·est + t)."""
+def _errors(est_pos: np.ndarray, gt_pos: np.ndarray) -> tuple[np.ndarray, float]:
+    """Per-pose error (m) after the Sim(3) fit and its scale s (gt ≈ s·R·est + t)."""
     from flownorm_vo.evaluation.metrics import umeyama
 
     R, t, s = umeyama(est_pos, gt_pos, with_scale=True)
-    err = np.linalg.norm((s * (R @ est_pos.T)).T + t - gt_pos, axis=1)
-    return float(np.sqrt(np.mean(err**2))), float(s)
+    return np.linalg.norm((s * (R @ est_pos.T)).T + t - gt_pos, axis=1), float(s)
+
+
+def _ate(est_pos: np.ndarray, gt_pos: np.ndarray) -> tuple[float, float]:
+    """Sim(3) ATE RMSE (m) and scale s."""
+    err, s = _errors(est_pos, gt_pos)
+    return float(np.sqrt(np.mean(err**2))), s
 
 
 class Recorder:
@@ -82,7 +87,10 @@ class Recorder:
             optimize()
             dt = time.perf_counter() - t0
             med2 = [np.median(kf.active.idepth) for kf in mapper.window if len(kf.active)]
+            last = getattr(mapper.ba, "last", None)
             self.ba.append({"newest": mapper.window[-1].frame_index, "ms": dt * 1e3,
+                            "its": (last.iterations, last.accepted,
+                                    last.energy_start, last.energy_end) if last else None,
                             "window": [[kf.frame_index, len(kf.active), len(kf.immature)]
                                        for kf in mapper.window],
                             "median_idepth_before": float(np.median(med)) if med else math.nan,
@@ -171,8 +179,10 @@ def diagnose(seq: Path, frames: int, skip: int, method: str, overrides: list[str
     ref = np.stack([gt_pose(s.timestamp)[:3, 3] for s in shells])
     length = float(np.linalg.norm(np.diff(ref, axis=0), axis=1).sum())
     ate, _ = _ate(est, ref)
+    err, _ = _errors(est, ref)
+    thirds = [float(np.sqrt(np.mean(e**2)) * 1e3) for e in np.array_split(err, 3)]
     out["trajectory"] = {"n": len(shells), "ate_mm": ate * 1e3, "ate_pct": 100 * ate / length,
-                         "length_m": length}
+                         "length_m": length, "rmse_mm_by_third": thirds}
     kfs = system.keyframes_all
     kf_gt = np.stack([gt_pose(k.timestamp)[:3, 3] for k in kfs])
     kf_fin = np.stack([k.T_world_cam[:3, 3] for k in kfs])
@@ -216,6 +226,11 @@ def diagnose(seq: Path, frames: int, skip: int, method: str, overrides: list[str
                  "median_idepth_ratio": _percentiles(np.array(
                      [b["median_idepth_after"] / b["median_idepth_before"] for b in rec.ba]))}
     out["ba_windows"] = [[b["newest"], b["window"]] for b in rec.ba]
+    its = np.array([b["its"][:2] for b in rec.ba if b["its"]])
+    if its.size:
+        out["ba"]["iterations_mean"] = float(its[:, 0].mean())
+        out["ba"]["accepted_mean"] = float(its[:, 1].mean())
+        out["ba"]["at_cap"] = float(np.mean(its[:, 0] >= its[:, 0].max()))
     out["activated_per_kf"] = _percentiles(np.array([len(a[1]) for a in rec.activated]))
     return out
 
@@ -226,7 +241,8 @@ def _brief(r: dict[str, Any]) -> str:
     lines = [
         f"{r['method']} skip {r['skip']} frames {r['frames']} ({r['seconds']:.0f} s, "
         f"losses {r['losses']})",
-        f"  trajectory ATE {t['ate_mm']:.2f} mm ({t['ate_pct']:.3f} %), n={t['n']}",
+        f"  trajectory ATE {t['ate_mm']:.2f} mm ({t['ate_pct']:.3f} %), n={t['n']}; by third "
+        + " / ".join(f"{x:.2f}" for x in t["rmse_mm_by_third"]) + " mm",
         f"  keyframes  ATE final {k['ate_final_mm']:.2f} mm, at insertion "
         f"{k['ate_insert_mm']:.2f} mm, n={k['n']}",
         f"  kf step scale {r['kf_step_scale'].get('p10', 0):.3f}/"
@@ -246,6 +262,9 @@ def _brief(r: dict[str, Any]) -> str:
             lines.append(f"  idepth rel err {name}: |e| med {d['median']:.4f} p90 {d['p90']:.4f}"
                          f" >5% {d['frac_gt_5pct']:.3f} >20% {d['frac_gt_20pct']:.3f} "
                          f"rms(clip) {d['rms_clip50']:.4f} n={d['n']}")
+    if "iterations_mean" in r["ba"]:
+        lines.append(f"  BA iterations mean {r['ba']['iterations_mean']:.2f}, accepted "
+                     f"{r['ba']['accepted_mean']:.2f}, at the cap {r['ba']['at_cap']:.2f}")
     lines.append(f"  BA n={r['ba']['n']} median {r['ba']['ms'].get('median', 0):.0f} ms; "
                  f"activated/kf median {r['activated_per_kf'].get('median', 0):.0f}")
     return "\n".join(lines)

@@ -61,3 +61,37 @@ def test_distance_score_never_picks_the_first_keyframe() -> None:
     assert m._choose_marginalized().frame_index == 0
     gone = _mapper(win).add_keyframe(_kf(70, 0.4, 0, 0))
     assert len(gone) == 1 and gone[0].frame_index != 0
+
+
+def test_activation_refines_candidates_and_holds_back_weak_ones() -> None:
+    """DSO's optimizeImmaturePoint: Gauss–Newton on the window pulls a candidate's inverse
+    depth to the truth; one whose depth the window hardly constrains (a keyframe pair
+    with no baseline) stays immature (retry), not activated."""
+    from test_backend import H as H_PLANE
+    from test_backend import K as K_PLANE
+    from test_backend import W as W_PLANE
+    from test_backend import make_window, true_idepth
+
+    kfs = make_window(np.random.default_rng(21), F=3, n_per=40)
+    host = kfs[0]
+    u, v = host.active.u, host.active.v
+    truth = true_idepth(host.T_world_cam, u, v)
+    start = truth * np.random.default_rng(3).uniform(0.9, 1.1, u.size)
+    for kf in kfs:
+        kf.immature = SimpleNamespace(u=u.astype(np.float32), v=v.astype(np.float32))
+        kf.active = ActivePoints.empty()
+        kf.points_out = 0
+    cfg = MappingConfig(activation_gn_iterations=3, activation_min_idepth_h=100.0)
+    m = Mapper(cfg, K_PLANE, W_PLANE, H_PLANE, seed=0)
+    m.window = kfs
+    out = m._refine_candidates({host.frame_index: (np.arange(u.size), start)})
+    ok, d, retry = out[host.frame_index]
+    err0 = np.median(np.abs(start / truth - 1))
+    err1 = np.median(np.abs(d[ok] / truth[ok] - 1))
+    assert ok.mean() > 0.8 and err1 < 0.2 * err0, (ok.mean(), err0, err1)
+    # no baseline: every keyframe at the host's pose → no inverse-depth information
+    for kf in kfs[1:]:
+        kf.T_world_cam = host.T_world_cam.copy()
+        kf.pyramid = host.pyramid
+    ok, _d, retry = m._refine_candidates({host.frame_index: (np.arange(u.size), start)})[0]
+    assert not ok.any() and retry.mean() > 0.8

@@ -15,11 +15,18 @@ import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from flownorm_vo.backend.optimizer import WindowBA
+from flownorm_vo.backend.window import (
+    INITIAL_ENERGY_TH,
+    build_window,
+    linearize,
+    point_quality,
+)
 from flownorm_vo.config import MappingConfig
 from flownorm_vo.frontend.activation import distance_map, spacing_select
 from flownorm_vo.frontend.brightness import relative_affine
@@ -182,6 +189,8 @@ class Mapper:
         dist = distance_map(occ)
         T_new_world = np.linalg.inv(newest.T_world_cam)
         activated = 0
+        picked: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame → (sel, idepth)
+        masks: dict[int, np.ndarray] = {}  # frame → immature points that stay
         for kf in self.window:
             imm = kf.immature
             if kf is newest or len(imm) == 0:  # the newest keyframe's points are untraced
@@ -202,8 +211,7 @@ class Mapper:
                 take = spacing_select(dist, xs, ys, imm.point_type[cand].astype(np.float64),
                                       self.min_act_dist)
                 sel = cand[take]
-                kf.active.append(imm.u[sel], imm.v[sel], d_est[take])
-                activated += int(sel.size)
+                picked[kf.frame_index] = (sel, d_est[take])
                 keep = np.ones(len(imm), bool)
                 keep[sel] = False
                 # DSO activatePointsMT: a candidate outside the newest keyframe is deleted
@@ -213,8 +221,85 @@ class Mapper:
             else:
                 keep = np.ones(len(imm), bool)
             keep &= ~removal_mask(imm)
+            masks[kf.frame_index] = keep
+        refined = self._refine_candidates(picked) if picked else {}
+        for kf in self.window:
+            keep = masks.get(kf.frame_index)
+            if keep is None:
+                continue
+            imm = kf.immature
+            if kf.frame_index in picked:
+                sel, d = picked[kf.frame_index]
+                ok, d, retry = refined.get(kf.frame_index, (np.ones(sel.size, bool), d, None))
+                kf.active.append(imm.u[sel[ok]], imm.v[sel[ok]], d[ok])
+                activated += int(ok.sum())
+                if retry is not None:
+                    keep[sel[retry]] = True  # not constrained enough yet: stays immature
             kf.immature = imm.subset(keep)
         return activated
+
+    def _refine_candidates(self, picked: dict[int, tuple[np.ndarray, np.ndarray]]
+                           ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """DSO's ``optimizeImmaturePoint`` for the activation candidates: ≤
+        ``activation_gn_iterations`` damped Gauss–Newton steps on each point's inverse depth
+        over its 8-pattern residuals in every other window keyframe (the BA's
+        linearisation, poses fixed). Per host: ``(activate, idepth, retry)`` — activate
+        points with ≥ 1 good residual and an inverse-depth Hessian above
+        ``activation_min_idepth_h`` (DSO ``minIdepthH_act`` = 100); ``retry``: finite ones
+        below it stay immature; the others are deleted."""
+        iters = self.cfg.activation_gn_iterations
+        if iters <= 0 or len(self.window) < 2:
+            return {}
+        proxies = []
+        for kf in self.window:
+            u = v = d = np.zeros(0)
+            if kf.frame_index in picked:
+                sel, d = picked[kf.frame_index]
+                u, v = kf.immature.u[sel].astype(np.float64), kf.immature.v[sel].astype(np.float64)
+            proxies.append(SimpleNamespace(
+                frame_index=kf.frame_index, T_world_cam=kf.T_world_cam, affine=kf.affine,
+                pyramid=kf.pyramid, active=ActivePoints(u, v, np.asarray(d, np.float64))))
+        th = np.array([self.ba.energy_th.get(kf.frame_index, INITIAL_ENERGY_TH)
+                       if self.ba is not None else INITIAL_ENERGY_TH for kf in self.window])
+        prob, kept = build_window(proxies, self.K, th)
+        if prob.n_points == 0:
+            return {}
+        huber = self.cfg.ba_huber
+        d = prob.idepth.copy()
+        lam = np.full(d.size, 0.1)
+        lin = linearize(prob, huber, True, idepth=d)
+        e = lin.energy.sum(1)
+        for _ in range(iters):
+            step = np.zeros_like(d)
+            np.divide(-lin.b_d, lin.H_dd * (1.0 + lam), out=step, where=lin.H_dd > 0)
+            d_new = np.where(np.isfinite(step), d + step, d)
+            d_new = np.where(d_new > 0, d_new, 0.5 * d)
+            trial = linearize(prob, huber, True, idepth=d_new)
+            e_new = trial.energy.sum(1)
+            better = e_new < e
+            d = np.where(better, d_new, d)
+            lam = np.where(better, 0.5 * lam, 5.0 * lam)
+            lin = linearize(prob, huber, True, idepth=d) if not better.all() else trial
+            e = lin.energy.sum(1)
+        n_in, _ = point_quality(lin)
+        good = (n_in >= 1) & np.isfinite(d) & (d > 0)
+        strong = good & (lin.H_dd > self.cfg.activation_min_idepth_h)
+        out: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        start = 0
+        for kf, k in zip(self.window, kept, strict=True):
+            if kf.frame_index not in picked:
+                start += k.size
+                continue
+            n = picked[kf.frame_index][0].size
+            ok, retry = np.zeros(n, bool), np.zeros(n, bool)
+            idepth = picked[kf.frame_index][1].astype(np.float64).copy()
+            sl = slice(start, start + k.size)
+            ok[k] = strong[sl]
+            retry[k] = good[sl] & ~strong[sl]
+            idepth[k] = d[sl]
+            start += k.size
+            out[kf.frame_index] = (ok, idepth, retry)
+        return out
 
     def prune_out_of_view(self, newest: Keyframe, margin: float = 2.0) -> int:
         """Remove active points that leave the newest keyframe's view from the window.
