@@ -50,6 +50,7 @@ def run_sequence(
     extra_sinks: list[Any] | None = None,
 ) -> dict[str, Any]:
     """Run the configured VO over a dataset; returns the final summary dict."""
+    from flownorm_vo.backend.mapper import scale_drift_summary
     from flownorm_vo.datasets import DatasetOptions, open_dataset
     from flownorm_vo.output.base import SinkGroup
     from flownorm_vo.output.files import RunFolderSink
@@ -82,7 +83,7 @@ def run_sequence(
     system = System(cfg, ds.K, ds.width, ds.height, flow_source=flow_source, sinks=group,
                     external_flow=oracle is not None)
     system.visuals = any(type(sk).__name__ == "RerunSink" for sk in sinks)
-    system.photometric_linear = ds.photometric_mode != "none"
+    system.mapper.photometric_linear = ds.photometric_mode != "none"
     group.on_start({
         "dataset": str(path), "layout": ds.layout, "frames_total": len(ds),
         "width": ds.width, "height": ds.height, "K": np.asarray(ds.K).tolist(),
@@ -113,6 +114,7 @@ def run_sequence(
             # where the run stopped: full-sequence index of the frame being loaded/processed
             files.summary["stopped_at_frame"] = int(ds.indices[done])
         counters = system.finish(status, error)
+        counters["scale_drift"] = scale_drift_summary(system.mapper.depth_ratios)
         if hasattr(ds, "close"):
             ds.close()
     summary = json.loads((out / "summary.json").read_text())

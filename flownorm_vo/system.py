@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from flownorm_vo.backend.mapper import Mapper, MappingJob, MappingThread, scale_drift_summary
+from flownorm_vo.backend.mapper import Mapper, MappingJob, MappingThread
 from flownorm_vo.config import Config
 from flownorm_vo.features import make_feature_extractor
 from flownorm_vo.features.pyramid import FeaturePyramidCache
@@ -82,9 +82,6 @@ class System:
         self.init_failures = 0
         self.flow_late = 0
         self.visuals = False  # per-frame points/residuals/flow for a viewer (costs ~1 ms)
-        #: images are photometrically corrected (irradiance ∝ exposure): known exposures then
-        #: fix the keyframes' brightness in the BA (run.py clears it for uncorrected data)
-        self.photometric_linear = True
         budget = cfg.flow.budget_ms if self.realtime else 1e9
         self.worker: FlowWorker | NoFlow = (
             NoFlow() if flow_source is None else FlowWorker(flow_source, budget_ms=budget))
@@ -102,7 +99,6 @@ class System:
         self.initializer: Initializer | None = None
         self._init_first: tuple[int, float, Pyramid, float | None] | None = None
         self._anchor = anchor
-        self._exposure0: float | None = None  # exposure of the map's first keyframe
         self.mapper.window = []
         self._ref = None
         self._last: FrameShell | None = None
@@ -198,16 +194,12 @@ class System:
         aff0 = np.zeros(2)
         alpha = math.log(exposure / exp0) if exposure and exp0 else 0.0
         aff1 = np.array([alpha, 0.0])
-        self._exposure0 = exp0
-        self.mapper.first_keyframe = i0
-        kf0 = Keyframe(i0, t0s, pyr0, T_w_first, aff0, self.mapper.new_immature(pyr0),
-                       affine_prior=self._exposure_prior(exp0))
+        kf0 = Keyframe(i0, t0s, pyr0, T_w_first, aff0, self.mapper.new_immature(pyr0))
         kf0.active.append(res.points[:, 0], res.points[:, 1], res.points[:, 2])
         kf0.immature = kf0.immature.subset(np.zeros(len(kf0.immature), bool))  # all active
-        self._insert_keyframe(kf0)
+        self._insert_keyframe(kf0, exp0)
         self._insert_keyframe(Keyframe(index, timestamp, pyr, T_w_second, aff1,
-                                       self.mapper.new_immature(pyr),
-                                       affine_prior=self._exposure_prior(exposure)))
+                                       self.mapper.new_immature(pyr)), exposure)
         self.worker.promote(index)
         self.initialized = True
         self._last = FrameShell(index, timestamp, T_w_second, aff1, exposure)
@@ -218,16 +210,8 @@ class System:
         return FrameResult(index, timestamp, T_w_second, "keyframe", rmse=res.rmse,
                            timings_ms=timings, extra={"initialized": True})
 
-    def _exposure_prior(self, exposure: float | None) -> np.ndarray | None:
-        """DSO's brightness with photometric calibration: A = log(t/t₀), B = 0 (None when
-        exposures are unknown or the images are not linear in irradiance)."""
-        e0 = self._exposure0
-        if not (self.photometric_linear and exposure and e0):
-            return None
-        return np.array([math.log(exposure / e0), 0.0])
-
-    def _insert_keyframe(self, kf: Keyframe) -> None:
-        gone = self.mapper.add_keyframe(kf)
+    def _insert_keyframe(self, kf: Keyframe, exposure: float | None) -> None:
+        gone = self.mapper.add_keyframe(kf, exposure)
         for g in gone:
             log.debug("keyframe %d left the window", g.frame_index)
             self.worker.evict(g.frame_index)
@@ -363,9 +347,8 @@ class System:
         if not job.is_keyframe:
             return
         kf = Keyframe(f.frame_index, f.timestamp, job.pyramid, f.T_world_cam, f.affine,
-                      self.mapper.new_immature(job.pyramid),
-                      affine_prior=self._exposure_prior(f.exposure))
-        self._insert_keyframe(kf)
+                      self.mapper.new_immature(job.pyramid))
+        self._insert_keyframe(kf, f.exposure)
         self.mapper.refine(kf)
         self._publish_reference()
 
@@ -408,7 +391,6 @@ class System:
         self.sink.close(status, error)
         return {
             "keyframes": len(self.keyframes_all),
-            "scale_drift": scale_drift_summary(self.mapper.depth_ratios),
             "losses": self.losses,
             "init_failures": self.init_failures,
             "flow_late": self.flow_late,

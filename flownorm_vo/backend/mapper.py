@@ -85,6 +85,10 @@ class Mapper:
         self.selector = PixelSelector(seed=seed)
         self.min_act_dist = 2.0
         self.first_keyframe = -1  # frame index of the map's first keyframe (never by distance)
+        self.exposure0: float | None = None  # its exposure (ms): the brightness origin
+        #: images are photometrically corrected (irradiance ∝ exposure): known exposures then
+        #: fix the keyframes' brightness in the BA (run.py clears it for uncorrected data)
+        self.photometric_linear = True
         self.map_points: list[np.ndarray] = []  # world points of keyframes that left
         self.ba: WindowBA | None = None
         #: (newest keyframe index, BA depth ratio) per window optimisation: scale drift
@@ -341,8 +345,13 @@ class Mapper:
             removed += int(gone.sum())
         return removed
 
-    def add_keyframe(self, kf: Keyframe) -> list[Keyframe]:
+    def add_keyframe(self, kf: Keyframe, exposure: float | None = None) -> list[Keyframe]:
         """Insert a keyframe; return the keyframes that left the window.
+
+        The first keyframe of a map (empty window: start or reset) is its brightness and
+        scale origin: ``first_keyframe``, and its ``exposure`` (ms) is t₀. With known
+        exposures on photometrically corrected images (``photometric_linear``) every
+        keyframe gets ``affine_prior = (log t/t₀, 0)``, DSO's brightness with calibration.
 
         DSO's ``flagFramesForMarginalization`` (before the new keyframe goes in): every
         keyframe with fewer than ``min_points_remaining`` of its points still live (active +
@@ -353,6 +362,10 @@ class Mapper:
         """
         cfg = self.cfg
         gone: list[Keyframe] = []
+        if not self.window:
+            self.first_keyframe, self.exposure0 = kf.frame_index, exposure
+        if self.photometric_linear and exposure and self.exposure0:
+            kf.affine_prior = np.array([math.log(exposure / self.exposure0), 0.0])
         if self.window:
             latest = self.window[-1]
             flagged = [
