@@ -99,9 +99,9 @@ class Recorder:
                 a = kf.active
                 self.last_active[kf.frame_index] = (a.u.copy(), a.v.copy(), a.idepth.copy())
 
-        def rec_add(kf: Any) -> list[Any]:
+        def rec_add(kf: Any, exposure: float | None = None) -> list[Any]:
             self.insert_pose[kf.frame_index] = kf.T_world_cam.copy()
-            return add_kf(kf)
+            return add_kf(kf, exposure)
 
         mapper.activate, mapper.optimize, mapper.add_keyframe = rec_activate, rec_optimize, rec_add
 
