@@ -74,7 +74,7 @@ def make_window(rng: np.random.Generator, F: int = 3, n_per: int = 25) -> list:
         v = rng.integers(20, H - 20, n_per).astype(np.float64)
         pts = ActivePoints(u, v, true_idepth(T, u, v))
         kfs.append(SimpleNamespace(frame_index=10 * f, T_world_cam=T, affine=np.zeros(2),
-                                   pyramid=Pyramid(render(T), K), active=pts))
+                                   pyramid=Pyramid(render(T), K), active=pts, points_out=0))
     return kfs
 
 
