@@ -116,13 +116,20 @@ keyframes:
   max_interval: 0
 mapping:
   max_keyframes: 7
+  min_keyframes: 5
+  min_points_remaining: 0.05
+  max_log_affine_in_window: 0.7
   immature_density: 1500
   point_density: 2000
+  activation_gn_iterations: 0
+  activation_min_idepth_h: 0.0
   bundle_adjustment: true
   ba_iterations: 6
   ba_huber: 9.0
   ba_affine_prior_a: 100000000.0
   ba_affine_prior_b: 100000.0
+  ba_exposure_prior_a: 1000000000000.0
+  ba_exposure_prior_b: 100000000.0
   ba_min_good: 1
   ba_lambda: 0.01
   ba_marginalize: true

@@ -129,8 +129,29 @@ class MappingConfig:
     """Keyframe window and point management."""
 
     max_keyframes: int = option(7, "keyframes in the window (DSO maxFrames)", low=2)
+    min_keyframes: int = option(
+        5, "keyframes the points-remaining / brightness rules leave at least (DSO minFrames)",
+        low=2
+    )
+    min_points_remaining: float = option(
+        0.05, "a keyframe with fewer of its points still live (active + immature) than this "
+        "fraction leaves the window (DSO minPointsRemaining)", low=0.0, high=1.0
+    )
+    max_log_affine_in_window: float = option(
+        0.7, "a keyframe whose brightness |log exposure ratio| to the newest exceeds this "
+        "leaves the window (DSO maxLogAffFacInWindow)", low=0.0
+    )
     immature_density: int = option(1500, "immature points selected per new keyframe", low=10)
     point_density: int = option(2000, "active points wanted in the window", low=10)
+    activation_gn_iterations: int = option(
+        0, "Gauss-Newton steps on a candidate's inverse depth over the window before it is "
+        "activated (DSO GNItsOnPointActivation: 3); 0: activate at the immature estimate "
+        "(docs/precision.md, finding 3)", low=0
+    )
+    activation_min_idepth_h: float = option(
+        0.0, "with activation_gn_iterations: inverse-depth Hessian a candidate needs to be "
+        "activated, weaker ones stay immature (DSO minIdepthH_act: 100)", low=0.0
+    )
     bundle_adjustment: bool = option(
         True, "windowed photometric bundle adjustment on every new keyframe"
     )
@@ -138,6 +159,14 @@ class MappingConfig:
     ba_huber: float = option(9.0, "Huber threshold of the BA residuals (intensity)", low=0.0)
     ba_affine_prior_a: float = option(1e8, "prior weight pulling each keyframe's A", low=0.0)
     ba_affine_prior_b: float = option(1e5, "prior weight pulling each keyframe's B", low=0.0)
+    ba_exposure_prior_a: float = option(
+        1e12, "with known exposures: prior weight pulling each keyframe's A to log(t/t0) "
+        "(DSO affineOptModeA)", low=0.0
+    )
+    ba_exposure_prior_b: float = option(
+        1e8, "with known exposures: prior weight pulling each keyframe's B to 0 (DSO "
+        "affineOptModeB)", low=0.0
+    )
     ba_min_good: int = option(1, "fewest good residuals a point needs to stay", low=0)
     ba_lambda: float = option(1e-2, "starting LM damping of the BA", low=0.0)
     ba_marginalize: bool = option(

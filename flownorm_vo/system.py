@@ -197,9 +197,9 @@ class System:
         kf0 = Keyframe(i0, t0s, pyr0, T_w_first, aff0, self.mapper.new_immature(pyr0))
         kf0.active.append(res.points[:, 0], res.points[:, 1], res.points[:, 2])
         kf0.immature = kf0.immature.subset(np.zeros(len(kf0.immature), bool))  # all active
-        self._insert_keyframe(kf0)
+        self._insert_keyframe(kf0, exp0)
         self._insert_keyframe(Keyframe(index, timestamp, pyr, T_w_second, aff1,
-                                       self.mapper.new_immature(pyr)))
+                                       self.mapper.new_immature(pyr)), exposure)
         self.worker.promote(index)
         self.initialized = True
         self._last = FrameShell(index, timestamp, T_w_second, aff1, exposure)
@@ -210,8 +210,8 @@ class System:
         return FrameResult(index, timestamp, T_w_second, "keyframe", rmse=res.rmse,
                            timings_ms=timings, extra={"initialized": True})
 
-    def _insert_keyframe(self, kf: Keyframe) -> None:
-        gone = self.mapper.add_keyframe(kf)
+    def _insert_keyframe(self, kf: Keyframe, exposure: float | None) -> None:
+        gone = self.mapper.add_keyframe(kf, exposure)
         for g in gone:
             log.debug("keyframe %d left the window", g.frame_index)
             self.worker.evict(g.frame_index)
@@ -348,7 +348,7 @@ class System:
             return
         kf = Keyframe(f.frame_index, f.timestamp, job.pyramid, f.T_world_cam, f.affine,
                       self.mapper.new_immature(job.pyramid))
-        self._insert_keyframe(kf)
+        self._insert_keyframe(kf, f.exposure)
         self.mapper.refine(kf)
         self._publish_reference()
 

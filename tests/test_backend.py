@@ -74,7 +74,7 @@ def make_window(rng: np.random.Generator, F: int = 3, n_per: int = 25) -> list:
         v = rng.integers(20, H - 20, n_per).astype(np.float64)
         pts = ActivePoints(u, v, true_idepth(T, u, v))
         kfs.append(SimpleNamespace(frame_index=10 * f, T_world_cam=T, affine=np.zeros(2),
-                                   pyramid=Pyramid(render(T), K), active=pts))
+                                   pyramid=Pyramid(render(T), K), active=pts, points_out=0))
     return kfs
 
 
@@ -279,6 +279,29 @@ def test_window_ba_writes_back_and_drops_outliers() -> None:
     assert set(ba.energy_th) == {kf.frame_index for kf in kfs}
 
 
+def test_window_ba_pins_brightness_to_the_exposure_prior() -> None:
+    """Known exposures (``Keyframe.affine_prior``): the BA pulls every keyframe's (A, B) to
+    (log t/t₀, 0) with DSO's stiff weights, whatever the tracker handed it; without them
+    the tracked values stay the prior means (weak weights)."""
+    true_aff = np.array([[0.0, 0.0], [0.2, 0.0], [-0.15, 0.0]])
+    drifted = np.array([[0.0, 0.0], [0.35, -12.0], [-0.4, 20.0]])  # tracker drift along A/B
+    out = {}
+    for with_prior in (True, False):
+        kfs = make_window(np.random.default_rng(11), F=3, n_per=40)
+        for f, kf in enumerate(kfs):
+            img = np.exp(true_aff[f, 0]) * kf.pyramid.images[0]  # exposure t_f/t_0
+            kf.pyramid = Pyramid(np.ascontiguousarray(img, np.float32), K)
+            kf.affine = drifted[f].copy()
+            kf.affine_prior = true_aff[f].copy() if with_prior else None
+        ba = WindowBA(SimpleNamespace(), K)
+        assert ba.affine_weights(kfs) == ((1e12, 1e8) if with_prior else (1e8, 1e5))
+        ba.optimize(kfs)
+        out[with_prior] = np.stack([kf.affine for kf in kfs])
+    np.testing.assert_allclose(out[True], true_aff, atol=1e-3)
+    # tracked values as prior means: the drift is not undone
+    assert np.abs(out[False] - true_aff)[:, 1].max() > 5.0
+
+
 def test_host_patterns_flag_border_points() -> None:
     kfs = make_window(np.random.default_rng(10), F=1, n_per=3)
     _c, w, valid = host_patterns(kfs[0].pyramid, np.array([1.0, 50.0]), np.array([50.0, 50.0]))
@@ -301,3 +324,22 @@ def test_vo_with_ba_beats_vo_without_on_rendered_sequence(tmp_path: Path) -> Non
         summary = run_sequence(seq, cfg, tmp_path / f"out_{ba}", progress=False)
         ate[ba] = summary["metrics"]["ate_percent"]
     assert ate[True] < 0.7 * ate[False], ate
+
+
+def test_window_ba_reports_the_scale_change_it_makes() -> None:
+    """``OptimizeResult.depth_ratio`` is the median depth after / before of the surviving
+    points: ~1 when the window's depths were right, and it follows a BA that rescales
+    them; ``scale_drift_summary`` multiplies the per-keyframe ratios."""
+    from flownorm_vo.backend.mapper import scale_drift_summary
+
+    kfs = make_window(np.random.default_rng(12), F=3, n_per=40)
+    res = WindowBA(SimpleNamespace(), K).optimize(kfs)
+    assert res is not None and abs(res.depth_ratio - 1.0) < 0.01
+    kfs = make_window(np.random.default_rng(12), F=3, n_per=40)
+    for kf in kfs:  # the idepths of the window's points are at 80 %
+        kf.active.idepth = kf.active.idepth * 0.8
+    res = WindowBA(SimpleNamespace(ba_iterations=20), K).optimize(kfs)
+    assert res is not None and res.depth_ratio < 0.9  # depths shrank back towards truth
+    s = scale_drift_summary([(10, 1.0), (20, 0.5), (30, 1.5)])
+    assert s["per_keyframe"][-1] == [30, 1.5, 0.75]
+    assert (s["cumulative_min"], s["cumulative_max"], s["largest_step"]) == (0.5, 1.0, 2.0)

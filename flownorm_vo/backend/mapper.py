@@ -15,10 +15,18 @@ import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 
 from flownorm_vo.backend.optimizer import WindowBA
+from flownorm_vo.backend.window import (
+    INITIAL_ENERGY_TH,
+    build_window,
+    linearize,
+    point_quality,
+)
 from flownorm_vo.config import MappingConfig
 from flownorm_vo.frontend.activation import distance_map, spacing_select
 from flownorm_vo.frontend.brightness import relative_affine
@@ -33,6 +41,28 @@ from flownorm_vo.frontend.pixel_selection import PixelSelector
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.geometry.transforms import reproject
 from flownorm_vo.state import ActivePoints, FrameShell, Keyframe
+
+
+def scale_drift_summary(depth_ratios: list[tuple[int, float]]) -> dict[str, Any]:
+    """Scale drift the window BAs made, for summary.json: per keyframe the ratio of the
+    window's depths after / before its BA and their running product (1 = no drift).
+
+    ``cumulative_min`` / ``cumulative_max`` bound the running product; ``largest_step``
+    is the ratio farthest from 1 (as max(r, 1/r)). The product runs over the whole run
+    (after a reset the map's scale is a new one anyway; ``losses`` says so).
+    """
+    if not depth_ratios:
+        return {"per_keyframe": [], "cumulative_min": 1.0, "cumulative_max": 1.0,
+                "largest_step": 1.0}
+    cum, rows = 1.0, []
+    lo = hi = 1.0
+    for kf, r in depth_ratios:
+        cum *= r
+        lo, hi = min(lo, cum), max(hi, cum)
+        rows.append([int(kf), round(float(r), 5), round(cum, 5)])
+    step = max(max(r, 1.0 / r) for _, r in depth_ratios if r > 0)
+    return {"per_keyframe": rows, "cumulative_min": lo, "cumulative_max": hi,
+            "largest_step": float(step)}
 
 
 class Mapper:
@@ -54,8 +84,15 @@ class Mapper:
         self.window: list[Keyframe] = []
         self.selector = PixelSelector(seed=seed)
         self.min_act_dist = 2.0
+        self.first_keyframe = -1  # frame index of the map's first keyframe (never by distance)
+        self.exposure0: float | None = None  # its exposure (ms): the brightness origin
+        #: images are photometrically corrected (irradiance ∝ exposure): known exposures then
+        #: fix the keyframes' brightness in the BA (run.py clears it for uncorrected data)
+        self.photometric_linear = True
         self.map_points: list[np.ndarray] = []  # world points of keyframes that left
         self.ba: WindowBA | None = None
+        #: (newest keyframe index, BA depth ratio) per window optimisation: scale drift
+        self.depth_ratios: list[tuple[int, float]] = []
 
     # ---------------------------------------------------------------- queries
     def n_active(self) -> int:
@@ -156,6 +193,8 @@ class Mapper:
         dist = distance_map(occ)
         T_new_world = np.linalg.inv(newest.T_world_cam)
         activated = 0
+        picked: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame → (sel, idepth)
+        masks: dict[int, np.ndarray] = {}  # frame → immature points that stay
         for kf in self.window:
             imm = kf.immature
             if kf is newest or len(imm) == 0:  # the newest keyframe's points are untraced
@@ -176,15 +215,95 @@ class Mapper:
                 take = spacing_select(dist, xs, ys, imm.point_type[cand].astype(np.float64),
                                       self.min_act_dist)
                 sel = cand[take]
-                kf.active.append(imm.u[sel], imm.v[sel], d_est[take])
-                activated += int(sel.size)
+                picked[kf.frame_index] = (sel, d_est[take])
                 keep = np.ones(len(imm), bool)
                 keep[sel] = False
+                # DSO activatePointsMT: a candidate outside the newest keyframe is deleted
+                # (else its host keeps "live" points that no frame sees again and is never
+                # marginalised by the points-remaining rule)
+                keep[cand[~inside]] = False
             else:
                 keep = np.ones(len(imm), bool)
             keep &= ~removal_mask(imm)
+            masks[kf.frame_index] = keep
+        refined = self._refine_candidates(picked) if picked else {}
+        for kf in self.window:
+            keep = masks.get(kf.frame_index)
+            if keep is None:
+                continue
+            imm = kf.immature
+            if kf.frame_index in picked:
+                sel, d = picked[kf.frame_index]
+                ok, d, retry = refined.get(kf.frame_index, (np.ones(sel.size, bool), d, None))
+                kf.active.append(imm.u[sel[ok]], imm.v[sel[ok]], d[ok])
+                activated += int(ok.sum())
+                if retry is not None:
+                    keep[sel[retry]] = True  # not constrained enough yet: stays immature
             kf.immature = imm.subset(keep)
         return activated
+
+    def _refine_candidates(self, picked: dict[int, tuple[np.ndarray, np.ndarray]]
+                           ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """DSO's ``optimizeImmaturePoint`` for the activation candidates: ≤
+        ``activation_gn_iterations`` damped Gauss–Newton steps on each point's inverse depth
+        over its 8-pattern residuals in every other window keyframe (the BA's
+        linearisation, poses fixed). Per host: ``(activate, idepth, retry)`` — activate
+        points with ≥ 1 good residual and an inverse-depth Hessian above
+        ``activation_min_idepth_h`` (DSO ``minIdepthH_act`` = 100); ``retry``: finite ones
+        below it stay immature; the others are deleted."""
+        iters = self.cfg.activation_gn_iterations
+        if iters <= 0 or len(self.window) < 2:
+            return {}
+        proxies = []
+        for kf in self.window:
+            u = v = d = np.zeros(0)
+            if kf.frame_index in picked:
+                sel, d = picked[kf.frame_index]
+                u, v = kf.immature.u[sel].astype(np.float64), kf.immature.v[sel].astype(np.float64)
+            proxies.append(SimpleNamespace(
+                frame_index=kf.frame_index, T_world_cam=kf.T_world_cam, affine=kf.affine,
+                pyramid=kf.pyramid, active=ActivePoints(u, v, np.asarray(d, np.float64))))
+        th = np.array([self.ba.energy_th.get(kf.frame_index, INITIAL_ENERGY_TH)
+                       if self.ba is not None else INITIAL_ENERGY_TH for kf in self.window])
+        prob, kept = build_window(proxies, self.K, th)
+        if prob.n_points == 0:
+            return {}
+        huber = self.cfg.ba_huber
+        d = prob.idepth.copy()
+        lam = np.full(d.size, 0.1)
+        lin = linearize(prob, huber, True, idepth=d)
+        e = lin.energy.sum(1)
+        for _ in range(iters):
+            step = np.zeros_like(d)
+            np.divide(-lin.b_d, lin.H_dd * (1.0 + lam), out=step, where=lin.H_dd > 0)
+            d_new = np.where(np.isfinite(step), d + step, d)
+            d_new = np.where(d_new > 0, d_new, 0.5 * d)
+            trial = linearize(prob, huber, True, idepth=d_new)
+            e_new = trial.energy.sum(1)
+            better = e_new < e
+            d = np.where(better, d_new, d)
+            lam = np.where(better, 0.5 * lam, 5.0 * lam)
+            lin = linearize(prob, huber, True, idepth=d) if not better.all() else trial
+            e = lin.energy.sum(1)
+        n_in, _ = point_quality(lin)
+        good = (n_in >= 1) & np.isfinite(d) & (d > 0)
+        strong = good & (lin.H_dd > self.cfg.activation_min_idepth_h)
+        out: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        start = 0
+        for kf, k in zip(self.window, kept, strict=True):
+            if kf.frame_index not in picked:
+                start += k.size
+                continue
+            n = picked[kf.frame_index][0].size
+            ok, retry = np.zeros(n, bool), np.zeros(n, bool)
+            idepth = picked[kf.frame_index][1].astype(np.float64).copy()
+            sl = slice(start, start + k.size)
+            ok[k] = strong[sl]
+            retry[k] = good[sl] & ~strong[sl]
+            idepth[k] = d[sl]
+            start += k.size
+            out[kf.frame_index] = (ok, idepth, retry)
+        return out
 
     def prune_out_of_view(self, newest: Keyframe, margin: float = 2.0) -> int:
         """Remove active points that leave the newest keyframe's view from the window.
@@ -220,30 +339,67 @@ class Mapper:
             a = kf.active
             to_map = gone if marg is None else marg[kf.frame_index]
             self.map_points.append(self._world(kf)[to_map])
+            kf.points_out += int(gone.sum())
             keep = ~gone
             kf.active = ActivePoints(a.u[keep], a.v[keep], a.idepth[keep])
             removed += int(gone.sum())
         return removed
 
-    def add_keyframe(self, kf: Keyframe) -> list[Keyframe]:
-        """Insert a keyframe; return the keyframes that left the window."""
-        self.window.append(kf)
+    def add_keyframe(self, kf: Keyframe, exposure: float | None = None) -> list[Keyframe]:
+        """Insert a keyframe; return the keyframes that left the window.
+
+        The first keyframe of a map (empty window: start or reset) is its brightness and
+        scale origin: ``first_keyframe``, and its ``exposure`` (ms) is t₀. With known
+        exposures on photometrically corrected images (``photometric_linear``) every
+        keyframe gets ``affine_prior = (log t/t₀, 0)``, DSO's brightness with calibration.
+
+        DSO's ``flagFramesForMarginalization`` (before the new keyframe goes in): every
+        keyframe with fewer than ``min_points_remaining`` of its points still live (active +
+        immature vs. those marginalised or dropped), or whose brightness is more than
+        ``max_log_affine_in_window`` off the newest's, leaves while more than
+        ``min_keyframes`` stay; then, while the window would exceed ``max_keyframes``, the
+        one with the largest distance score (:meth:`_choose_marginalized`).
+        """
+        cfg = self.cfg
         gone: list[Keyframe] = []
-        while len(self.window) > self.cfg.max_keyframes:
-            victim = self._choose_marginalized()
-            if self.ba is not None:  # fold it into the BA's prior
-                self.ba.marginalize_frame(self.window, victim)
-            self.window.remove(victim)
-            gone.append(victim)
-            self.map_points.append(self._world(victim))
+        if not self.window:
+            self.first_keyframe, self.exposure0 = kf.frame_index, exposure
+        if self.photometric_linear and exposure and self.exposure0:
+            kf.affine_prior = np.array([math.log(exposure / self.exposure0), 0.0])
+        if self.window:
+            latest = self.window[-1]
+            flagged = [
+                k for k in self.window
+                if (len(k.active) + len(k.immature) < cfg.min_points_remaining
+                    * (len(k.active) + len(k.immature) + k.points_out))
+                or abs(float(k.affine[0] - latest.affine[0])) > cfg.max_log_affine_in_window
+            ]
+            for victim in flagged:
+                if len(self.window) <= cfg.min_keyframes:
+                    break
+                self._marginalize(victim, gone)
+        self.window.append(kf)
+        while len(self.window) > cfg.max_keyframes:
+            self._marginalize(self._choose_marginalized(), gone)
         return gone
 
+    def _marginalize(self, victim: Keyframe, gone: list[Keyframe]) -> None:
+        if self.ba is not None:  # fold it into the BA's prior
+            self.ba.marginalize_frame(self.window, victim)
+        self.window.remove(victim)
+        gone.append(victim)
+        self.map_points.append(self._world(victim))
+
     def _choose_marginalized(self) -> Keyframe:
-        """DSO's distance score: far from the newest keyframe, close to the others."""
+        """DSO's distance score: far from the newest keyframe, close to the others. The
+        map's first keyframe is never chosen (DSO: ``frameID == 0``); only the points rule
+        removes it."""
         newest = self.window[-1]
         pos = [kf.T_world_cam[:3, 3] for kf in self.window]
         best, best_score = self.window[0], -math.inf
         for i, kf in enumerate(self.window[:-1]):
+            if kf.frame_index == self.first_keyframe and len(self.window) > 2:
+                continue
             d_new = float(np.linalg.norm(pos[i] - newest.T_world_cam[:3, 3]))
             s = sum(
                 1.0 / (float(np.linalg.norm(pos[i] - pos[j])) + 1e-5)
@@ -267,7 +423,12 @@ class Mapper:
             return
         if self.ba is None:
             self.ba = WindowBA(self.cfg, self.K)
-        self.ba.optimize(self.window)
+        n_before = [len(kf.active) for kf in self.window]
+        res = self.ba.optimize(self.window)
+        for kf, n in zip(self.window, n_before, strict=True):
+            kf.points_out += max(n - len(kf.active), 0)  # dropped by the BA
+        if res is not None:
+            self.depth_ratios.append((self.window[-1].frame_index, res.depth_ratio))
 
     def reset(self) -> list[Keyframe]:
         """Tracking was lost: move the window's active points to the map and empty the
