@@ -53,16 +53,52 @@ def test_each_frame_encoded_once_and_flow_against_keyframe() -> None:
         assert w.cached_keyframes() == [3]
 
 
-def test_late_flow_is_counted_and_skipped() -> None:
+def test_late_flow_is_counted_skipped_and_cancelled() -> None:
     src = SplitSource(delay_s=0.2)
     w = FlowWorker(src, budget_ms=20)
-    w.submit(0, _img(1), None)
+    first = w.submit(0, _img(1), None)
+    time.sleep(0.05)  # the worker is encoding frame 0 now
     w.promote(0)
     fut = w.submit(1, _img(2), 0)
     assert w.wait(fut) is None
     assert w.late == 1
-    assert fut.result(timeout=5).flow[0, 0, 0] == 1.0  # it still completes
+    assert fut.cancelled() and w.cancelled == 1  # not started: it never runs
+    assert first.result(timeout=5) is None  # the running one completes
     w.close()
+    assert src.encoded == [1.0]  # frame 1 was never encoded
+
+
+def test_stale_frames_are_cancelled_and_the_task_list_stays_bounded() -> None:
+    """A tracker that never waits (a slow source): every new frame cancels the older ones
+    still queued, so the worker's list holds the newest frame and the bookkeeping only."""
+    src = SplitSource(delay_s=0.03)
+    with FlowWorker(src, budget_ms=0) as w:
+        w.wait(w.submit(0, _img(0), None), 5000)
+        w.promote(0)
+        futs = []
+        for i in range(1, 40):
+            futs.append(w.submit(i, _img(i), 0))
+            assert w.pending() <= 2  # the newest frame (+ the promote of frame 0)
+            time.sleep(0.002)
+        last = w.wait(futs[-1], 5000)
+        assert last is not None and last.flow[0, 0, 0] == 39.0
+        assert sum(f.cancelled() for f in futs) >= 30
+        assert len(src.encoded) <= 10  # only the frames the worker actually started
+
+
+def test_a_cancelled_frame_can_still_become_a_keyframe() -> None:
+    src = SplitSource(delay_s=0.05)
+    with FlowWorker(src, budget_ms=0) as w:
+        w.wait(w.submit(0, _img(0), None), 5000)
+        w.promote(0)
+        w.submit(1, _img(100), 0)  # the worker starts this one
+        time.sleep(0.01)
+        w.submit(2, _img(5), 0)  # still queued ...
+        w.promote(2)  # ... and a keyframe
+        fut = w.submit(3, _img(9), 2)  # cancels frame 2's flow, not its features
+        f = w.wait(fut, 5000)
+        assert f is not None and f.flow[0, 0, 0] == 4.0  # 9 − 5: flow from keyframe 2
+        assert w.cached_keyframes() == [0, 2]
 
 
 def test_source_exception_surfaces_in_caller() -> None:

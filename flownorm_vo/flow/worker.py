@@ -8,18 +8,21 @@ Sources without that split (OpenCV DIS, the oracle) get ``predict(host_image,
 target_image)`` with the keyframe's image as its "features".
 
 The caller never waits longer than its budget: :meth:`FlowWorker.wait` returns None for
-late flow (the frame is then tracked without FlowNorm) and counts it. Exceptions raised
-in the worker surface in the caller when it waits. ``close`` shuts the thread down
-cleanly and is idempotent.
+late flow (the frame is then tracked without FlowNorm), counts it and cancels it — late
+flow is not queued: a prediction not started yet never runs, and a new submission cancels
+every earlier one still waiting (the tracker has moved on). A cancelled frame keeps its
+image, so it can still become a keyframe: its features are computed when it is promoted.
+The task list therefore holds at most the newest frame plus the keyframe bookkeeping.
+Exceptions raised in the worker surface in the caller when it waits. ``close`` shuts the
+thread down cleanly and is idempotent.
 """
 
 from __future__ import annotations
 
 import inspect
 import logging
-import queue
 import threading
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from concurrent.futures import Future
 from typing import Any
 
@@ -30,6 +33,15 @@ from flownorm_vo.flow.base import FlowField
 log = logging.getLogger(__name__)
 
 _STOP = object()
+
+
+class _Unencoded:
+    """The image of a frame whose flow was cancelled: encoded only if it is promoted."""
+
+    __slots__ = ("image",)
+
+    def __init__(self, image: np.ndarray) -> None:
+        self.image = image
 
 
 class FlowWorker:
@@ -45,9 +57,11 @@ class FlowWorker:
         self._recent: OrderedDict[int, Any] = OrderedDict()
         self._recent_max = max(1, int(recent_frames))
         self._lock = threading.Lock()
-        self._tasks: queue.Queue[Any] = queue.Queue()
+        self._wake = threading.Condition(self._lock)
+        self._tasks: deque[Any] = deque()
         self._closed = False
         self.late = 0
+        self.cancelled = 0
         self.delivered = 0
         self.encodes = 0
         self._thread = threading.Thread(target=self._loop, name="flow-worker", daemon=True)
@@ -67,20 +81,51 @@ class FlowWorker:
         if self._closed:
             raise RuntimeError("FlowWorker is closed")
         fut: Future[FlowField | None] = Future()
-        self._tasks.put(("frame", frame_id, image, (reference_id, prior), fut))
+        with self._wake:
+            kept: deque[Any] = deque()
+            images: dict[int, np.ndarray] = {}
+            for task in self._tasks:  # frames not started yet are stale: cancel them
+                if task is not _STOP and task[0] == "frame" and task[4].cancel():
+                    self._remember(task[1], _Unencoded(task[2]))
+                    images[task[1]] = task[2]
+                    self.cancelled += 1
+                elif task is not _STOP and task[0] == "promote" and task[1] in images:
+                    kept.append(("promote", task[1], images[task[1]], None, None))
+                else:
+                    kept.append(task)
+            kept.append(("frame", frame_id, image, (reference_id, prior), fut))
+            self._tasks = kept
+            self._wake.notify()
         return fut
 
     def promote(self, frame_id: int) -> None:
         """Keep the features of an already submitted frame: it became a keyframe."""
-        self._tasks.put(("promote", frame_id, None, None, None))
+        self._put(("promote", frame_id, None, None, None))
 
     def evict(self, frame_id: int) -> None:
         """Drop a keyframe's features: it left the window."""
-        self._tasks.put(("evict", frame_id, None, None, None))
+        self._put(("evict", frame_id, None, None, None))
+
+    def pending(self) -> int:
+        """Tasks waiting for the worker thread (bounded: see the module docstring)."""
+        with self._lock:
+            return len(self._tasks)
+
+    def _put(self, task: Any) -> None:
+        with self._wake:
+            self._tasks.append(task)
+            self._wake.notify()
+
+    def _remember(self, frame_id: int, features: Any) -> None:
+        """Keep a frame's features among the recent ones (caller holds the lock)."""
+        self._recent[frame_id] = features
+        while len(self._recent) > self._recent_max:
+            self._recent.popitem(last=False)
 
     def wait(self, fut: Future[FlowField | None], budget_ms: float | None = None
              ) -> FlowField | None:
-        """The flow if it arrives within the budget, else None (counted as late).
+        """The flow if it arrives within the budget, else None (counted as late, and
+        cancelled when the worker has not started it).
 
         An exception raised by the source is re-raised here.
         """
@@ -89,6 +134,8 @@ class FlowWorker:
             flow = fut.result(timeout=timeout)
         except TimeoutError:
             self.late += 1
+            if fut.cancel():
+                self.cancelled += 1
             return None
         if flow is not None:
             self.delivered += 1
@@ -104,7 +151,7 @@ class FlowWorker:
         if self._closed:
             return
         self._closed = True
-        self._tasks.put(_STOP)
+        self._put(_STOP)
         self._thread.join(timeout=30.0)
 
     def __enter__(self) -> FlowWorker:
@@ -128,15 +175,24 @@ class FlowWorker:
 
     def _loop(self) -> None:
         while True:
-            task = self._tasks.get()
+            with self._wake:
+                while not self._tasks:
+                    self._wake.wait()
+                task = self._tasks.popleft()
             if task is _STOP:
                 return
             kind, frame_id, image, ref, fut = task
             reference_id, prior = ref if kind == "frame" else (None, None)
             if kind == "promote":
                 with self._lock:
-                    if frame_id in self._recent:
-                        self._keyframes[frame_id] = self._recent[frame_id]
+                    features = self._recent.get(frame_id)
+                if features is None and image is not None:  # cancelled while queued
+                    features = _Unencoded(image)
+                if isinstance(features, _Unencoded):  # its flow was cancelled
+                    features = self._encode(features.image)
+                with self._lock:
+                    if features is not None:
+                        self._keyframes[frame_id] = features
                     else:
                         log.warning("flow worker: frame %d promoted but not encoded", frame_id)
                 continue
@@ -144,14 +200,14 @@ class FlowWorker:
                 with self._lock:
                     self._keyframes.pop(frame_id, None)
                 continue
-            if fut.set_running_or_notify_cancel() is False:
+            if fut.set_running_or_notify_cancel() is False:  # cancelled late
+                with self._lock:
+                    self._remember(frame_id, _Unencoded(image))
                 continue
             try:
                 features = self._encode(image)
                 with self._lock:
-                    self._recent[frame_id] = features
-                    while len(self._recent) > self._recent_max:
-                        self._recent.popitem(last=False)
+                    self._remember(frame_id, features)
                     host = self._keyframes.get(reference_id) if reference_id is not None else None
                 flow = self._decode(host, features, prior) if host is not None else None
                 fut.set_result(flow)
