@@ -2,6 +2,11 @@
 method: flownorm
 system:
   mode: deterministic
+  playback_speed: 0.0
+  degrade_order: [viewer, immature_tracing, ba_iterations, shift_search, flow]
+  degrade_budget_ms: 0.0
+  degrade_recover: 15
+  degrade_ba_iterations: 2
 dataset:
   start: 0
   end: null

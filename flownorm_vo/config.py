@@ -24,6 +24,7 @@ from typing import Any, TypeVar
 
 import yaml
 
+from flownorm_vo.degrade import SHED_STEPS
 from flownorm_vo.errors import ConfigError
 from flownorm_vo.frontend.initializer import InitializerConfig
 from flownorm_vo.frontend.keyframes import KeyframePolicyConfig
@@ -200,6 +201,31 @@ class SystemConfig:
         "mapping in its own thread, tracking never waits on it or on late flow",
         choices=("deterministic", "realtime"),
     )
+    playback_speed: float = option(
+        0.0, "0: frames as fast as the loop takes them (nothing dropped); s > 0: frame k is "
+        "released at t_k / s (1: camera rate), and the loop takes the newest released frame "
+        "(older waiting ones are dropped, as a camera driver does; docs/realtime.md). A live "
+        "camera is always played at its own rate", low=0.0)
+    degrade_order: list[str] = option(
+        list(SHED_STEPS), "when a frame's tracking latency exceeds the budget, the next of "
+        f"these is given up (empty: never); steps: {', '.join(SHED_STEPS)} (docs/realtime.md)")
+    degrade_budget_ms: float = option(
+        0.0, "tracking latency budget of the degradation (0: one frame period of the "
+        "playback)", low=0.0)
+    degrade_recover: int = option(
+        15, "frames in a row under half the budget before the last step given up is restored",
+        low=1)
+    degrade_ba_iterations: int = option(
+        2, "window BA iterations per keyframe while ba_iterations is given up", low=1)
+
+    def validate(self) -> None:
+        """Raise ConfigError for an unknown or repeated degradation step."""
+        for step in self.degrade_order:
+            if step not in SHED_STEPS:
+                raise ConfigError(f"'system.degrade_order' names {step!r}; allowed steps: "
+                                  f"{', '.join(SHED_STEPS)}")
+        if len(set(self.degrade_order)) != len(self.degrade_order):
+            raise ConfigError(f"'system.degrade_order' repeats a step: {self.degrade_order}")
 
 
 @dataclass

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
@@ -138,6 +139,7 @@ class PacedFrames(Generic[F]):
         self.paced = self.live or self.speed > 0
         self.latencies_ms: list[float] = []
         self._slot: _Slot[F] = _Slot()
+        self._release_times: deque[float] = deque(maxlen=32)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._taken = 0
@@ -166,6 +168,15 @@ class PacedFrames(Generic[F]):
         ms = (self.clock.now() - item.released_at) * 1e3
         self.latencies_ms.append(ms)
         return ms
+
+    @property
+    def period_ms(self) -> float:
+        """Median interval between the recent releases in ms (NaN before two releases):
+        one frame period of the playback, speed included."""
+        times = list(self._release_times)
+        if len(times) < 2:
+            return math.nan
+        return float(np.median(np.diff(times))) * 1e3
 
     @property
     def frames_dropped(self) -> int:
@@ -215,6 +226,7 @@ class PacedFrames(Generic[F]):
                     self.clock.sleep_until(released_at, self._stop)
                     if self._stop.is_set():
                         break
+                self._release_times.append(released_at)
                 self._slot.put(Released(frame, released_at))
         except BaseException as exc:  # surfaces in the consumer at its next take
             self._slot.close(exc)

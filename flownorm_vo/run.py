@@ -11,13 +11,16 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from flownorm_vo.config import Config, dump_config
+from flownorm_vo.degrade import LoadShedder
 from flownorm_vo.errors import ConfigError, FlownormError, InputError
+from flownorm_vo.pacing import PacedFrames
 
 if TYPE_CHECKING:
     from flownorm_vo.flow.oracle import SequenceOracleFlow
@@ -40,6 +43,63 @@ def make_flow_source(cfg: Config) -> Any:
         weights = fc.weights or network_source.DEFAULT_WEIGHTS
         return network_source.NetworkFlowSource(weights=weights, sigma=fc.sigma)
     return None
+
+
+class Playback:
+    """The frame loop: feeds ``frames`` to the system at ``system.playback_speed``
+    (:mod:`flownorm_vo.pacing`), with the degradation policy of :mod:`flownorm_vo.degrade`
+    when paced. Any iterable of :class:`~flownorm_vo.datasets.base.FrameRecord` works: a
+    dataset, or a live camera (a source with ``live = True``), which then runs through the
+    same pacing, newest-frame hand-over, latency accounting and degradation.
+    """
+
+    def __init__(self, system: Any, cfg: Any, frames: Any,
+                 oracle: SequenceOracleFlow | None = None) -> None:
+        self.system = system
+        self.cfg = cfg
+        self.oracle = oracle
+        self.paced = PacedFrames(frames, cfg.playback_speed)
+        self.shedder = (LoadShedder.from_order(cfg.degrade_order, cfg.degrade_budget_ms,
+                                               cfg.degrade_recover)
+                        if self.paced.paced and cfg.degrade_order else None)
+        self.done = 0  # frames processed or dropped so far (the next one's position)
+
+    def run(self) -> None:
+        """Process every frame the pacing hands over; exceptions propagate."""
+        system, shedder, paced = self.system, self.shedder, self.paced
+        for item in paced:
+            rec = item.frame
+            self.done += item.dropped_before
+            if shedder is not None:
+                system.shed = shedder.shed
+            flow = None
+            host = system.flow_host_index
+            if self.oracle is not None and host is not None:
+                flow = self.oracle.flow(host, rec.index)
+            system.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms, flow=flow)
+            latency_ms = paced.posed(item)
+            if shedder is not None:
+                if self.cfg.degrade_budget_ms <= 0 and math.isfinite(paced.period_ms):
+                    shedder.budget_ms = paced.period_ms  # one frame period
+                shedder.update(latency_ms)
+            self.done += 1
+
+    def close(self) -> None:
+        """Stop the pacing's producer thread."""
+        self.paced.close()
+
+    def report(self) -> dict[str, Any]:
+        """summary.json entries: ``frames_dropped``, ``latency_ms`` (p50/p95/max, release to
+        pose), ``playback`` (speed, live, frames taken), ``degradation`` when paced."""
+        stats = self.paced.stats()
+        out: dict[str, Any] = {
+            "frames_dropped": stats["frames_dropped"],
+            "latency_ms": stats["latency_ms"],
+            "playback": {k: stats[k] for k in ("playback_speed", "live", "frames_taken")},
+        }
+        if self.shedder is not None:
+            out["degradation"] = self.shedder.report()
+        return out
 
 
 def run_sequence(
@@ -89,15 +149,9 @@ def run_sequence(
         "ground_truth": ds.ground_truth,
     })
     status, error = "finished", None
-    done = 0  # selected frames fully processed; ds.indices[done] is the one in hand
+    playback = Playback(system, cfg.system, ds, oracle)
     try:
-        for rec in ds:
-            flow = None
-            host = system.flow_host_index
-            if oracle is not None and host is not None:
-                flow = oracle.flow(host, rec.index)
-            system.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms, flow=flow)
-            done += 1
+        playback.run()
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted by the user"
         raise
@@ -108,9 +162,12 @@ def run_sequence(
         status, error = "failed", f"{type(exc).__name__}: {exc}"
         raise
     finally:
+        playback.close()
+        done = playback.done
         if status != "finished" and done < len(ds):
             # where the run stopped: full-sequence index of the frame being loaded/processed
             files.summary["stopped_at_frame"] = int(ds.indices[done])
+        files.summary.update(playback.report())
         counters = system.finish(status, error)
         if hasattr(ds, "close"):
             ds.close()

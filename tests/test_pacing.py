@@ -98,6 +98,7 @@ def test_speed_factor_scales_the_release_times() -> None:
     assert got.frame.index == 2 and got.released_at == pytest.approx(0.05)
     clock.advance_to(0.5 * 0.25 + 1e-9, src)  # the whole 0.25 s of timestamps
     assert [r.frame.index for r in it] == [5]
+    assert paced.period_ms == pytest.approx(25.0)  # one frame period at speed 2
     paced.close()
 
 

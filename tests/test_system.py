@@ -134,9 +134,9 @@ def test_flownorm_hands_the_flow_worker_a_motion_prior(small_sequence: Path, tmp
     seen: list[object] = []
     submit = FlowWorker.submit
 
-    def spy(self, frame_id, image, reference_id, prior=None):  # type: ignore[no-untyped-def]
+    def spy(self, frame_id, image, reference_id, prior=None, **kw):  # type: ignore[no-untyped-def]
         seen.append(prior)
-        return submit(self, frame_id, image, reference_id, prior)
+        return submit(self, frame_id, image, reference_id, prior, **kw)
 
     monkeypatch.setattr(FlowWorker, "submit", spy)
     _run(small_sequence, tmp_path / "on", "method=flownorm", "dataset.max_frames=12")

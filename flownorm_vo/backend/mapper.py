@@ -10,9 +10,10 @@ The state it works on is :mod:`flownorm_vo.state`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-import queue
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -254,20 +255,28 @@ class Mapper:
                 best, best_score = kf, score
         return best
 
-    def refine(self, newest: Keyframe) -> None:
+    def refine(self, newest: Keyframe, ba_iterations: int | None = None) -> None:
         """Map a new keyframe (already inserted): move the points that left its view to the
-        map, activate converged immature points, optimise the window."""
+        map, activate converged immature points, optimise the window (with at most
+        ``ba_iterations`` LM iterations, when given: graceful degradation)."""
         self.prune_out_of_view(newest)
         self.activate(newest)
-        self.optimize()
+        self.optimize(ba_iterations)
 
-    def optimize(self) -> None:
-        """Window optimisation: photometric bundle adjustment (:mod:`flownorm_vo.backend`)."""
+    def optimize(self, iterations: int | None = None) -> None:
+        """Window optimisation: photometric bundle adjustment (:mod:`flownorm_vo.backend`);
+        ``iterations`` caps the LM iterations of this call."""
         if not self.cfg.bundle_adjustment:
             return
         if self.ba is None:
             self.ba = WindowBA(self.cfg, self.K)
-        self.ba.optimize(self.window)
+        full = self.ba.settings
+        if iterations is not None and iterations < full.iterations:
+            self.ba.settings = dataclasses.replace(full, iterations=iterations)
+        try:
+            self.ba.optimize(self.window)
+        finally:
+            self.ba.settings = full
 
     def reset(self) -> list[Keyframe]:
         """Tracking was lost: move the window's active points to the map and empty the
@@ -286,27 +295,52 @@ class MappingJob:
     frame: FrameShell
     pyramid: Pyramid
     is_keyframe: bool
+    ba_iterations: int | None = None  # fewer BA iterations (graceful degradation)
 
 
 class MappingThread:
-    """DSO's mapping thread (real-time mode): runs ``handle`` on the queued jobs in order —
-    keyframes always, of the other frames only the newest waiting — and keeps an
-    exception for the tracking thread to raise (:meth:`take_error`)."""
+    """DSO's mapping thread (real-time mode): runs ``handle`` on the waiting jobs in order —
+    keyframes always, of the other frames only the newest — and keeps an exception for
+    the tracking thread to raise (:meth:`take_error`).
+
+    Its inbox is bounded: a new job replaces every waiting non-keyframe job (counted in
+    :attr:`skipped`; it traces the immature points in a newer frame), keyframes are never
+    replaced, and the tracker makes no new keyframe while one waits
+    (``System._kf_pending``), so at most one keyframe and one other frame wait
+    (:attr:`most_waiting`). :meth:`put` never blocks.
+    """
 
     def __init__(self, handle: Callable[[MappingJob], None]) -> None:
         self._handle = handle
-        self._jobs: queue.Queue[MappingJob | None] = queue.Queue()
+        self._cv = threading.Condition()
+        self._jobs: deque[MappingJob | None] = deque()
+        self._busy = False
         self._error: BaseException | None = None
-        self.skipped = 0  # frames not traced because a newer one waited
+        self.skipped = 0  # frames not traced because a newer one came
+        self.most_waiting = 0
         self._thread = threading.Thread(target=self._loop, name="mapping", daemon=True)
         self._thread.start()
 
-    def put(self, job: MappingJob) -> None:
-        self._jobs.put(job)
+    def put(self, job: MappingJob | None) -> None:
+        """Queue ``job`` (None: stop once the waiting keyframes are handled)."""
+        with self._cv:
+            kept = deque(j for j in self._jobs if j is None or j.is_keyframe)
+            self.skipped += len(self._jobs) - len(kept)
+            kept.append(job)
+            self._jobs = kept
+            self.most_waiting = max(self.most_waiting, len(kept))
+            self._cv.notify_all()
+
+    def waiting(self) -> int:
+        """Jobs waiting now (≤ 2, see the class docstring)."""
+        with self._cv:
+            return len(self._jobs)
 
     def drain(self) -> None:
-        """Wait until every queued job has been handled."""
-        self._jobs.join()
+        """Wait until every waiting job has been handled."""
+        with self._cv:
+            while self._jobs or self._busy:
+                self._cv.wait()
 
     def take_error(self) -> BaseException | None:
         """The exception a job raised (once), or None."""
@@ -314,23 +348,25 @@ class MappingThread:
         return exc
 
     def close(self) -> BaseException | None:
-        """Handle what is queued, stop the thread; return a job's exception, if any."""
-        self._jobs.put(None)
+        """Handle the waiting keyframes, stop the thread; return a job's exception, if any."""
+        self.put(None)
         self._thread.join(timeout=120.0)
         return self.take_error()
 
     def _loop(self) -> None:
         while True:
-            job = self._jobs.get()
+            with self._cv:
+                while not self._jobs:
+                    self._cv.wait()
+                job = self._jobs.popleft()
+                self._busy = job is not None
             if job is None:
-                self._jobs.task_done()
                 return
             try:
-                if not job.is_keyframe and not self._jobs.empty():
-                    self.skipped += 1  # a newer frame waits: trace with that one
-                else:
-                    self._handle(job)
+                self._handle(job)
             except BaseException as exc:  # surfaces in the tracking thread
                 self._error = exc
             finally:
-                self._jobs.task_done()
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()

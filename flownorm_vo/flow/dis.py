@@ -115,7 +115,8 @@ class DisFlowSource:
         return to_uint8(img)
 
     def predict(self, host_image: np.ndarray, target_image: np.ndarray,
-                prior: MotionPrior | None = None) -> FlowField:
+                prior: MotionPrior | None = None, shift_search: bool | None = None
+                ) -> FlowField:
         """Flow host → target on the working grid (Hw, Ww, 2) float32, σ in those pixels.
 
         With a ``prior`` (the flow a predicted pose implies, :mod:`flownorm_vo.flow.prior`)
@@ -130,7 +131,8 @@ class DisFlowSource:
         the global image shift that phase correlation finds between the host and the
         target warped by it (large rotations move the whole image; DIS does not follow
         displacements beyond ~40 working-grid pixels). The flow with the lower median
-        photometric warp error is returned.
+        photometric warp error is returned. ``shift_search`` False turns that off for this
+        call (None: the source's setting).
         """
         if np.shape(host_image) != np.shape(target_image):
             raise ValueError(
@@ -142,7 +144,7 @@ class DisFlowSource:
         h, w = a.shape
         start = None if prior is None else prior.on_grid(w, h)
         flow = self._flow_from(a, b, start)
-        if not self.shift_search:
+        if not (self.shift_search if shift_search is None else shift_search):
             return FlowField(flow=np.asarray(flow, dtype=np.float32), sigma=self.sigma,
                              source=f"{self.name}-{self.preset}")
         err = warp_error(a, b, flow)

@@ -11,7 +11,8 @@ The caller never waits longer than its budget: :meth:`FlowWorker.wait` returns N
 late flow (the frame is then tracked without FlowNorm), counts it and cancels it — late
 flow is not queued: a prediction not started yet never runs, and a new submission cancels
 every earlier one still waiting (the tracker has moved on). A cancelled frame keeps its
-image, so it can still become a keyframe: its features are computed when it is promoted.
+image, so it can still become a keyframe: its features are computed when it is promoted
+(the system promotes a frame before it submits the next one).
 The task list therefore holds at most the newest frame plus the keyframe bookkeeping.
 Exceptions raised in the worker surface in the caller when it waits. ``close`` shuts the
 thread down cleanly and is idempotent.
@@ -51,8 +52,10 @@ class FlowWorker:
         self.source = source
         self.budget_ms = float(budget_ms)
         self._split = hasattr(source, "encode") and hasattr(source, "decode")
-        self._takes_prior = (not self._split and hasattr(source, "predict")
-                             and "prior" in inspect.signature(source.predict).parameters)
+        params = (inspect.signature(source.predict).parameters
+                  if not self._split and hasattr(source, "predict") else {})
+        self._takes_prior = "prior" in params
+        self._takes_shift = "shift_search" in params
         self._keyframes: dict[int, Any] = {}
         self._recent: OrderedDict[int, Any] = OrderedDict()
         self._recent_max = max(1, int(recent_frames))
@@ -70,13 +73,15 @@ class FlowWorker:
     # ---------------------------------------------------------------- caller side
 
     def submit(
-        self, frame_id: int, image: np.ndarray, reference_id: int | None, prior: Any = None
+        self, frame_id: int, image: np.ndarray, reference_id: int | None, prior: Any = None,
+        shift_search: bool = True,
     ) -> Future[FlowField | None]:
         """Encode ``image`` and, when ``reference_id`` is a cached keyframe, decode the
         reference→frame flow. The future holds the FlowField (None without reference).
 
         ``prior`` (a :class:`~flownorm_vo.flow.prior.MotionPrior`) goes to sources whose
-        ``predict`` takes one (DIS); the network source ignores it.
+        ``predict`` takes one (DIS); the network source ignores it. ``shift_search`` False
+        skips DIS's second start for this frame (graceful degradation, :mod:`..degrade`).
         """
         if self._closed:
             raise RuntimeError("FlowWorker is closed")
@@ -86,14 +91,15 @@ class FlowWorker:
             images: dict[int, np.ndarray] = {}
             for task in self._tasks:  # frames not started yet are stale: cancel them
                 if task is not _STOP and task[0] == "frame" and task[4].cancel():
-                    self._remember(task[1], _Unencoded(task[2]))
+                    # no _remember here: that could push out the features of a frame the
+                    # worker is busy on, promoted after it in the list
                     images[task[1]] = task[2]
                     self.cancelled += 1
                 elif task is not _STOP and task[0] == "promote" and task[1] in images:
                     kept.append(("promote", task[1], images[task[1]], None, None))
                 else:
                     kept.append(task)
-            kept.append(("frame", frame_id, image, (reference_id, prior), fut))
+            kept.append(("frame", frame_id, image, (reference_id, prior, shift_search), fut))
             self._tasks = kept
             self._wake.notify()
         return fut
@@ -166,12 +172,16 @@ class FlowWorker:
         self.encodes += 1
         return self.source.encode(image) if self._split else image
 
-    def _decode(self, host: Any, target: Any, prior: Any) -> FlowField:
+    def _decode(self, host: Any, target: Any, prior: Any, shift_search: bool = True
+                ) -> FlowField:
         if self._split:
             return self.source.decode(host, target)
+        kwargs: dict[str, Any] = {}
         if prior is not None and self._takes_prior:
-            return self.source.predict(host, target, prior=prior)
-        return self.source.predict(host, target)
+            kwargs["prior"] = prior
+        if not shift_search and self._takes_shift:
+            kwargs["shift_search"] = False
+        return self.source.predict(host, target, **kwargs)
 
     def _loop(self) -> None:
         while True:
@@ -182,7 +192,7 @@ class FlowWorker:
             if task is _STOP:
                 return
             kind, frame_id, image, ref, fut = task
-            reference_id, prior = ref if kind == "frame" else (None, None)
+            reference_id, prior, shift = ref if kind == "frame" else (None, None, True)
             if kind == "promote":
                 with self._lock:
                     features = self._recent.get(frame_id)
@@ -209,7 +219,7 @@ class FlowWorker:
                 with self._lock:
                     self._remember(frame_id, features)
                     host = self._keyframes.get(reference_id) if reference_id is not None else None
-                flow = self._decode(host, features, prior) if host is not None else None
+                flow = self._decode(host, features, prior, shift) if host is not None else None
                 fut.set_result(flow)
             except BaseException as exc:  # surfaces in the caller's wait()
                 fut.set_exception(exc)
@@ -222,7 +232,7 @@ class NoFlow:
     late = 0
 
     def submit(self, frame_id: int, image: np.ndarray, reference_id: int | None,
-               prior: Any = None) -> None:
+               prior: Any = None, shift_search: bool = True) -> None:
         return None
 
     def promote(self, frame_id: int) -> None:

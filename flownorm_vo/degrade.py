@@ -1,0 +1,82 @@
+"""Graceful degradation: what the frame loop gives up, in a configured order, when behind.
+
+At camera rate (``system.playback_speed`` > 0 or a live camera) every frame's tracking
+latency — from its release to its pose — is compared with the budget
+(``system.degrade_budget_ms``; 0 means one frame period of the playback). A frame over
+the budget sheds one more step of ``system.degrade_order``; ``system.degrade_recover``
+frames in a row under half the budget take the last step back. The steps:
+
+``viewer``
+    no per-frame points, residuals and flow for the viewer (the image and pose still go out).
+``immature_tracing``
+    frames that are not keyframes do not refine the immature points (no mapping job);
+    keyframes still trace, so the map catches up at the next one.
+``ba_iterations``
+    the window BA of a keyframe runs ``system.degrade_ba_iterations`` LM iterations instead
+    of ``mapping.ba_iterations``; the next keyframes' BA, at full strength, refines the
+    same window further.
+``shift_search``
+    DIS skips its second, phase-correlation start (``flow.shift_search``) for the frame.
+``flow``
+    no flow for the frame at all: it is tracked as ``method: dso`` would (no FlowNorm
+    weights, no FlowInit pose); the flow worker is not even asked.
+
+Deterministic playback (speed 0) never sheds anything, so runs stay reproducible.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+#: every step the policy knows, in the default order (the cheapest loss first)
+SHED_STEPS = ("viewer", "immature_tracing", "ba_iterations", "shift_search", "flow")
+
+
+@dataclass
+class LoadShedder:
+    """The degradation level: how many steps of ``order`` are shed for the next frame."""
+
+    order: tuple[str, ...] = SHED_STEPS
+    budget_ms: float = 33.0
+    recover_frames: int = 15
+    level: int = 0
+    frames_at_level: list[int] = field(default_factory=list)
+    _calm: int = 0
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.order if s not in SHED_STEPS]
+        if unknown:
+            raise ValueError(f"unknown degradation step {unknown[0]!r}; known: {SHED_STEPS}")
+        if len(set(self.order)) != len(self.order):
+            raise ValueError(f"degradation order names a step twice: {self.order}")
+        self.frames_at_level = [0] * (len(self.order) + 1)
+
+    @classmethod
+    def from_order(cls, order: Sequence[str], budget_ms: float, recover_frames: int
+                   ) -> LoadShedder:
+        return cls(tuple(order), float(budget_ms), int(recover_frames))
+
+    @property
+    def shed(self) -> frozenset[str]:
+        """The steps given up for the next frame."""
+        return frozenset(self.order[: self.level])
+
+    def update(self, latency_ms: float) -> None:
+        """A frame got its pose ``latency_ms`` after its release: move the level."""
+        self.frames_at_level[self.level] += 1
+        if latency_ms > self.budget_ms:
+            self.level = min(self.level + 1, len(self.order))
+            self._calm = 0
+        elif latency_ms <= 0.5 * self.budget_ms:
+            self._calm += 1
+            if self._calm >= self.recover_frames and self.level > 0:
+                self.level -= 1
+                self._calm = 0
+        else:
+            self._calm = 0
+
+    def report(self) -> dict[str, object]:
+        """For summary.json: the order and how many frames ran at each level."""
+        return {"order": list(self.order), "budget_ms": self.budget_ms,
+                "frames_at_level": list(self.frames_at_level)}

@@ -1,0 +1,99 @@
+"""Camera-rate playback in the frame loop: run folders, summary fields, a live camera."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flownorm_vo.config import load_config
+from flownorm_vo.datasets import DatasetOptions, open_dataset
+from flownorm_vo.datasets.base import FrameRecord
+from flownorm_vo.run import Playback, make_flow_source, run_sequence
+from flownorm_vo.system import System
+from flownorm_vo.trajectory import read_tum
+
+
+def test_fast_playback_drops_frames_keeps_them_out_of_the_trajectory(
+        small_sequence: Path, tmp_path: Path) -> None:
+    """At 8× camera rate (240 frames/s) the loop cannot keep up: the newest frame is taken,
+    the others are dropped, counted, and absent from trajectory.txt."""
+    n = 60
+    cfg = load_config(None, ["method=dso", "system.playback_speed=8",
+                             f"dataset.max_frames={n}"])
+    s = run_sequence(small_sequence, cfg, tmp_path, progress=False)
+    assert s["status"] == "finished"
+    assert s["frames_dropped"] > 0
+    assert s["frames"] + s["frames_dropped"] == n
+    assert s["playback"] == {"playback_speed": 8.0, "live": False, "frames_taken": s["frames"]}
+    lat = s["latency_ms"]
+    assert 0 < lat["p50"] <= lat["p95"] <= lat["max"]
+    traj = read_tum(tmp_path / "trajectory.txt")
+    all_ts = open_dataset(small_sequence, DatasetOptions(max_frames=n)).timestamps
+    assert len(traj) == s["frames_tracked"] < n
+    assert np.isin(np.round(traj.timestamps, 6), np.round(all_ts, 6)).all()
+    deg = s["degradation"]
+    assert sum(deg["frames_at_level"]) == s["frames"] and deg["frames_at_level"][0] < s["frames"]
+    assert deg["budget_ms"] == pytest.approx(1000 / 30 / 8, rel=0.01)  # one frame period
+
+
+def test_speed_zero_drops_nothing_and_never_degrades(small_sequence: Path,
+                                                     tmp_path: Path) -> None:
+    cfg = load_config(None, ["method=dso", "dataset.max_frames=12"])
+    s = run_sequence(small_sequence, cfg, tmp_path, progress=False)
+    assert s["frames_dropped"] == 0 and s["frames"] == 12 and "degradation" not in s
+    assert s["latency_ms"]["max"] >= s["latency_ms"]["p50"] > 0
+
+
+class FakeCamera:
+    """A live source: frames of a recorded sequence, produced at ``fps`` of wall time and
+    stamped on capture (as a camera driver would); the frame loop cannot pace it."""
+
+    live = True
+
+    def __init__(self, frames: list[FrameRecord], fps: float) -> None:
+        self.frames, self.period = frames, 1.0 / fps
+        self.captured = 0
+
+    def __iter__(self) -> Iterator[FrameRecord]:
+        t0 = time.perf_counter()
+        for k, rec in enumerate(self.frames):
+            time.sleep(max(0.0, t0 + k * self.period - time.perf_counter()))
+            self.captured += 1
+            yield FrameRecord(rec.index, time.perf_counter() - t0, rec.exposure_ms,
+                              rec.image, "camera")
+
+
+def test_live_camera_runs_through_the_same_pacing(small_sequence: Path) -> None:
+    ds = open_dataset(small_sequence, DatasetOptions(max_frames=75, prefetch=0))
+    cam = FakeCamera(list(ds), fps=120.0)  # 4x the sequence's rate: 0.62 s of frames
+    # playback_speed 0 would read a recorded source flat out; a live one is paced anyway
+    cfg = load_config(None, ["method=flownorm", "system.mode=realtime"])
+    system = System(cfg, ds.K, ds.width, ds.height, flow_source=make_flow_source(cfg))
+    taken: list[int] = []
+    process = system.process
+
+    def spy(index: int, *args: object, **kw: object) -> object:
+        taken.append(index)
+        assert index >= cam.captured - 2  # the newest frame captured so far
+        return process(index, *args, **kw)
+
+    system.process = spy  # type: ignore[method-assign]
+    playback = Playback(system, cfg.system, cam)
+    t0 = time.perf_counter()
+    try:
+        playback.run()
+    finally:
+        playback.close()
+        counters = system.finish()
+    wall = time.perf_counter() - t0
+    report = playback.report()
+    assert wall >= 74 / 120 - 0.01  # never ahead of the camera
+    assert report["playback"]["live"] and report["frames_dropped"] > 0
+    assert len(taken) + report["frames_dropped"] == 75
+    assert taken == sorted(taken) and taken[-1] == ds.indices[-1]
+    assert counters["losses"] <= 1
+    assert "degradation" in report and sum(report["degradation"]["frames_at_level"]) == len(taken)
