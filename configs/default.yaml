@@ -3,6 +3,7 @@ method: flownorm
 system:
   mode: deterministic
   playback_speed: 0.0
+  warm_up_frames: 12
   degrade_order: [viewer, immature_tracing, ba_iterations, shift_search, flow]
   degrade_budget_ms: 0.0
   degrade_recover: 15

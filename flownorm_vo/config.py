@@ -206,6 +206,9 @@ class SystemConfig:
         "released at t_k / s (1: camera rate), and the loop takes the newest released frame "
         "(older waiting ones are dropped, as a camera driver does; docs/realtime.md). A live "
         "camera is always played at its own rate", low=0.0)
+    warm_up_frames: int = option(
+        12, "at camera rate, frames a throw-away system runs first so the compiled kernels "
+        "are loaded before the clock starts (0: none)", low=0)
     degrade_order: list[str] = option(
         list(SHED_STEPS), "when a frame's tracking latency exceeds the budget, the next of "
         f"these is given up (empty: never); steps: {', '.join(SHED_STEPS)} (docs/realtime.md)")
@@ -213,7 +216,7 @@ class SystemConfig:
         0.0, "tracking latency budget of the degradation (0: one frame period of the "
         "playback)", low=0.0)
     degrade_recover: int = option(
-        15, "frames in a row under half the budget before the last step given up is restored",
+        15, "frames in a row within the budget before the last step given up is restored",
         low=1)
     degrade_ba_iterations: int = option(
         2, "window BA iterations per keyframe while ba_iterations is given up", low=1)

@@ -4,7 +4,8 @@ At camera rate (``system.playback_speed`` > 0 or a live camera) every frame's tr
 latency — from its release to its pose — is compared with the budget
 (``system.degrade_budget_ms``; 0 means one frame period of the playback). A frame over
 the budget sheds one more step of ``system.degrade_order``; ``system.degrade_recover``
-frames in a row under half the budget take the last step back. The steps:
+frames in a row within the budget take the last step back (if that step was what kept
+the frames in time, the next frame over the budget sheds it again). The steps:
 
 ``viewer``
     no per-frame points, residuals and flow for the viewer (the image and pose still go out).
@@ -68,13 +69,11 @@ class LoadShedder:
         if latency_ms > self.budget_ms:
             self.level = min(self.level + 1, len(self.order))
             self._calm = 0
-        elif latency_ms <= 0.5 * self.budget_ms:
+        else:
             self._calm += 1
             if self._calm >= self.recover_frames and self.level > 0:
                 self.level -= 1
                 self._calm = 0
-        else:
-            self._calm = 0
 
     def report(self) -> dict[str, object]:
         """For summary.json: the order and how many frames ran at each level."""

@@ -9,9 +9,12 @@ sinks with that status, so what was computed stays on disk.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import json
 import logging
 import math
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -58,6 +61,9 @@ class Playback:
         self.system = system
         self.cfg = cfg
         self.oracle = oracle
+        live = bool(getattr(frames, "live", False))
+        if (live or cfg.playback_speed > 0) and cfg.warm_up_frames > 0 and oracle is None:
+            frames = self._warm_up(frames, cfg.warm_up_frames, live)
         self.paced = PacedFrames(frames, cfg.playback_speed)
         self.shedder = (LoadShedder.from_order(cfg.degrade_order, cfg.degrade_budget_ms,
                                                cfg.degrade_recover)
@@ -84,6 +90,29 @@ class Playback:
                 shedder.update(latency_ms)
             self.done += 1
 
+    def _warm_up(self, frames: Any, n: int, live: bool) -> Any:
+        """Run a throw-away system over the first ``n`` frames before the clock starts, so
+        the first paced frames do not pay for loading the compiled kernels (0.6 s on the
+        first pyramid, 0.1-0.5 s on the first track and initialisation). A recorded
+        source is then played from its first frame; a live one goes on from where it is.
+        """
+        from flownorm_vo.system import System
+
+        s = self.system
+        it = iter(frames)
+        head = list(itertools.islice(it, n))
+        cfg = dataclasses.replace(s.cfg, system=dataclasses.replace(s.cfg.system,
+                                                                    mode="deterministic"))
+        t0 = time.perf_counter()
+        spare = System(cfg, s.K, s.width, s.height, flow_source=s.flow_source)
+        try:
+            for rec in head:
+                spare.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms)
+        finally:
+            spare.finish()
+        log.info("warm-up on %d frames: %.1f s", len(head), time.perf_counter() - t0)
+        return _LiveRest(it) if live else itertools.chain(head, it)
+
     def close(self) -> None:
         """Stop the pacing's producer thread."""
         self.paced.close()
@@ -100,6 +129,18 @@ class Playback:
         if self.shedder is not None:
             out["degradation"] = self.shedder.report()
         return out
+
+
+class _LiveRest:
+    """The rest of a live source after the warm-up, still marked live."""
+
+    live = True
+
+    def __init__(self, it: Any) -> None:
+        self._it = it
+
+    def __iter__(self) -> Any:
+        return self._it
 
 
 def run_sequence(

@@ -36,13 +36,16 @@ def test_level_rises_over_budget_and_falls_after_calm_frames() -> None:
     for _ in range(10):
         sh.update(100.0)
     assert sh.level == len(SHED_STEPS) and sh.shed == set(SHED_STEPS)  # capped
-    sh.update(20.0)  # between half and the whole budget: holds the level
+    sh.update(20.0)
+    sh.update(29.0)
+    sh.update(31.0)  # over again: the calm streak starts anew
     sh.update(10.0)
     sh.update(10.0)
     assert sh.level == len(SHED_STEPS)
-    sh.update(10.0)  # third calm frame in a row: one step back
+    sh.update(10.0)  # third frame in a row within the budget: one step back
     assert sh.level == len(SHED_STEPS) - 1 and "flow" not in sh.shed
-    assert sum(sh.report()["frames_at_level"]) == 16
+    sh.update(12.0)
+    assert sum(sh.report()["frames_at_level"]) == 19
 
 
 def test_custom_order_and_bad_steps() -> None:

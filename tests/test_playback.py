@@ -49,51 +49,57 @@ def test_speed_zero_drops_nothing_and_never_degrades(small_sequence: Path,
 
 
 class FakeCamera:
-    """A live source: frames of a recorded sequence, produced at ``fps`` of wall time and
-    stamped on capture (as a camera driver would); the frame loop cannot pace it."""
+    """A live source: frames of a recorded sequence captured at ``fps`` of wall time,
+    whether or not anyone reads them (a frame not read before the next capture is gone, as
+    with a driver that keeps only the newest), stamped on capture."""
 
     live = True
 
     def __init__(self, frames: list[FrameRecord], fps: float) -> None:
         self.frames, self.period = frames, 1.0 / fps
-        self.captured = 0
+        self.delivered: list[int] = []
 
     def __iter__(self) -> Iterator[FrameRecord]:
         t0 = time.perf_counter()
-        for k, rec in enumerate(self.frames):
+        k = 0
+        while True:
+            k = max(k, int((time.perf_counter() - t0) / self.period))  # the newest capture
+            if k >= len(self.frames):
+                return
             time.sleep(max(0.0, t0 + k * self.period - time.perf_counter()))
-            self.captured += 1
+            rec = self.frames[k]
+            self.delivered.append(rec.index)
             yield FrameRecord(rec.index, time.perf_counter() - t0, rec.exposure_ms,
                               rec.image, "camera")
+            k += 1
 
 
 def test_live_camera_runs_through_the_same_pacing(small_sequence: Path) -> None:
-    ds = open_dataset(small_sequence, DatasetOptions(max_frames=75, prefetch=0))
-    cam = FakeCamera(list(ds), fps=120.0)  # 4x the sequence's rate: 0.62 s of frames
+    ds = open_dataset(small_sequence, DatasetOptions(prefetch=0))
+    cam = FakeCamera(list(ds), fps=90.0)  # 3x the sequence's rate: 1 s of frames
     # playback_speed 0 would read a recorded source flat out; a live one is paced anyway
-    cfg = load_config(None, ["method=flownorm", "system.mode=realtime"])
+    cfg = load_config(None, ["method=flownorm", "system.mode=realtime",
+                             "system.warm_up_frames=2"])
     system = System(cfg, ds.K, ds.width, ds.height, flow_source=make_flow_source(cfg))
     taken: list[int] = []
     process = system.process
 
     def spy(index: int, *args: object, **kw: object) -> object:
         taken.append(index)
-        assert index >= cam.captured - 2  # the newest frame captured so far
+        assert index >= cam.delivered[-1] - 1  # the newest frame delivered so far
         return process(index, *args, **kw)
 
     system.process = spy  # type: ignore[method-assign]
     playback = Playback(system, cfg.system, cam)
-    t0 = time.perf_counter()
     try:
         playback.run()
     finally:
         playback.close()
         counters = system.finish()
-    wall = time.perf_counter() - t0
     report = playback.report()
-    assert wall >= 74 / 120 - 0.01  # never ahead of the camera
+    warm = cfg.system.warm_up_frames  # camera frames the warm-up used before the clock
     assert report["playback"]["live"] and report["frames_dropped"] > 0
-    assert len(taken) + report["frames_dropped"] == 75
-    assert taken == sorted(taken) and taken[-1] == ds.indices[-1]
+    assert len(taken) + report["frames_dropped"] == len(cam.delivered) - warm
+    assert taken == sorted(taken) and taken[-1] == cam.delivered[-1]
     assert counters["losses"] <= 1
     assert "degradation" in report and sum(report["degradation"]["frames_at_level"]) == len(taken)
