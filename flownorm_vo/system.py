@@ -249,7 +249,7 @@ class System:
         ref = self._current_reference()
         assert self._last is not None
         tries = trial_ladder(ref.T_world_ref, self._last, self._prelast,
-                             self.cfg.tracking.rotation_tries)
+                             self.cfg.tracking.rotation_tries, timestamp)
         shed = self.shed
         fut = self._request_flow(index, image, ref, tries[0], flow, shed)
         pyr = self._pyramid(image, timings)  # while the flow worker runs

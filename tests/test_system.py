@@ -91,6 +91,22 @@ def test_trial_ladder_is_dsos() -> None:
     np.testing.assert_allclose(tries[4], np.eye(4))  # back at the keyframe
     angles = [np.degrees(np.arccos((np.trace(T[:3, :3]) - 1) / 2)) for T in tries[5:]]
     assert np.allclose(sorted(angles)[:6], 2.29, atol=0.01)
+    # a dropped frame (gap twice the last one): constant velocity first, then DSO's ladder
+    scaled = trial_poses(T_last_ref, V, time_scale=2.0)
+    assert len(scaled) == 32
+    np.testing.assert_allclose(scaled[0][0, 3], 0.20)  # 0.05 per frame period, two periods
+    for a, b in zip(scaled[1:6], tries[:5], strict=True):
+        np.testing.assert_allclose(a, b)
+    np.testing.assert_allclose(scaled[6] @ np.linalg.inv(scaled[0]), tries[5] @
+                               np.linalg.inv(tries[0]), atol=1e-12)  # rotations around it
+    R = np.eye(4)
+    R[:3, :3] = cv2.Rodrigues(np.array([0.0, 0.02, 0.0]))[0]
+    V_rot = R.copy()
+    V_rot[0, 3] = -0.05
+    third = trial_poses(np.eye(4), V_rot, time_scale=1.5)[0]  # 1.5 periods of a screw motion
+    want = np.linalg.inv(V_rot)
+    half = np.linalg.inv(trial_poses(np.eye(4), V_rot, time_scale=0.5)[0])
+    np.testing.assert_allclose(third, want @ np.linalg.inv(half), atol=1e-9)
 
 
 def test_realtime_mode_maps_in_its_own_thread(small_sequence: Path, tmp_path: Path) -> None:
