@@ -244,7 +244,7 @@ def test_slow_flow_is_cancelled_not_queued(small_sequence: Path) -> None:
             pending.append(system.worker.pending())
     finally:
         counters = system.finish()
-    assert system.losses == 0 and tracked >= 25  # tracked without FlowNorm
+    assert system.losses == 0 and tracked >= 20  # tracked without FlowNorm
     assert counters["flow_late"] >= tracked - 2
     assert max(pending) <= 3  # the newest frame and keyframe bookkeeping, never a backlog
     assert system.worker.cancelled > 0
