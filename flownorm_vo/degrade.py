@@ -10,17 +10,18 @@ the frames in time, the next frame over the budget sheds it again). The steps:
 ``viewer``
     no per-frame points, residuals and flow for the viewer (the image and pose still go out).
 ``immature_tracing``
-    frames that are not keyframes do not refine the immature points (no mapping job);
-    keyframes still trace, so the map catches up at the next one.
+    frames that are not keyframes do not refine the immature points; keyframes still
+    trace, so the map catches up at the next one.
 ``ba_iterations``
     the window BA of a keyframe runs ``system.degrade_ba_iterations`` LM iterations instead
-    of ``mapping.ba_iterations``; the next keyframes' BA, at full strength, refines the
-    same window further.
+    of ``mapping.ba_iterations`` (it applies to the keyframe the mapper handles next); the
+    next keyframes' BA, at full strength, refines the same window further.
 ``shift_search``
     DIS skips its second, phase-correlation start (``flow.shift_search``) for the frame.
 ``flow``
     no flow for the frame at all: it is tracked as ``method: dso`` would (no FlowNorm
-    weights, no FlowInit pose); the flow worker is not even asked.
+    weights, no FlowInit pose); the flow worker only encodes it (in case it becomes a
+    keyframe) and computes no flow.
 
 Deterministic playback (speed 0) never sheds anything, so runs stay reproducible.
 """
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 #: every step the policy knows, in the default order (the cheapest loss first)
 SHED_STEPS = ("viewer", "immature_tracing", "ba_iterations", "shift_search", "flow")
@@ -79,3 +81,14 @@ class LoadShedder:
         """For summary.json: the order and how many frames ran at each level."""
         return {"order": list(self.order), "budget_ms": self.budget_ms,
                 "frames_at_level": list(self.frames_at_level)}
+
+
+def apply(system: Any, shed: frozenset[str], ba_iterations: int, visuals: bool) -> None:
+    """Put ``shed`` into effect for the system's next frame: every step's switch in one
+    place (the viewer extras, the mapper's tracing and BA iterations, the flow worker's
+    shift search and flow). ``visuals``: whether the run wants viewer extras at all."""
+    system.visuals = visuals and "viewer" not in shed
+    system.mapper.trace_frames = "immature_tracing" not in shed
+    system.mapper.ba_iterations = ba_iterations if "ba_iterations" in shed else None
+    system.worker.shift_search = "shift_search" not in shed
+    system.worker.decode = "flow" not in shed

@@ -22,6 +22,7 @@ import numpy as np
 
 from flownorm_vo.config import Config, dump_config
 from flownorm_vo.degrade import LoadShedder
+from flownorm_vo.degrade import apply as apply_shed
 from flownorm_vo.errors import ConfigError, FlownormError, InputError
 from flownorm_vo.pacing import PacedFrames
 
@@ -69,6 +70,7 @@ class Playback:
                                                cfg.degrade_recover)
                         if self.paced.paced and cfg.degrade_order else None)
         self.done = 0  # frames processed or dropped so far (the next one's position)
+        self.visuals = system.visuals  # what the run wants when nothing is shed
 
     def run(self) -> None:
         """Process every frame the pacing hands over; exceptions propagate."""
@@ -77,7 +79,7 @@ class Playback:
             rec = item.frame
             self.done += item.dropped_before
             if shedder is not None:
-                system.shed = shedder.shed
+                apply_shed(system, shedder.shed, self.cfg.degrade_ba_iterations, self.visuals)
             flow = None
             host = system.flow_host_index
             if self.oracle is not None and host is not None:

@@ -82,14 +82,6 @@ class System:
         self.init_failures = 0
         self.flow_late = 0
         self.visuals = False  # per-frame points/residuals/flow for a viewer (costs ~1 ms)
-        #: steps of the degradation policy given up for the next frame (:mod:`.degrade`),
-        #: set by the frame loop (:class:`~flownorm_vo.run.Playback`); empty at speed 0
-        self.shed: frozenset[str] = frozenset()
-        self.tracing_skipped = 0  # frames not traced: immature_tracing given up
-        self.flow_shed = 0  # frames tracked without flow: flow given up
-        #: mapping costs in ms (either thread): tracing per frame, the keyframe's refinement
-        #: (prune, activate, window BA) and its whole mapping step
-        self._map_ms: dict[str, list[float]] = {"trace": [], "refine": [], "keyframe": []}
         budget = cfg.flow.budget_ms if self.realtime else 1e9
         self.worker: FlowWorker | NoFlow = (
             NoFlow() if flow_source is None else FlowWorker(flow_source, budget_ms=budget))
@@ -250,8 +242,7 @@ class System:
         assert self._last is not None
         tries = trial_ladder(ref.T_world_ref, self._last, self._prelast,
                              self.cfg.tracking.rotation_tries, timestamp)
-        shed = self.shed
-        fut = self._request_flow(index, image, ref, tries[0], flow, shed)
+        fut = self._request_flow(index, image, ref, tries[0], flow)
         pyr = self._pyramid(image, timings)  # while the flow worker runs
         alpha0, beta0 = relative_affine(ref.affine, self._last.affine)
         if exposure and self._last.exposure:
@@ -284,19 +275,15 @@ class System:
         if is_kf:
             self.worker.promote(index)
         t0 = time.perf_counter()
-        ba_iterations = (self.cfg.system.degrade_ba_iterations
-                         if "ba_iterations" in shed else None)
-        job = MappingJob(shell, pyr, is_kf, ba_iterations)
-        if not is_kf and "immature_tracing" in shed:
-            self.tracing_skipped += 1  # the next keyframe traces them
-        elif self._mapping is not None:  # real-time: the mapping thread takes it
+        job = MappingJob(shell, pyr, is_kf)
+        if self._mapping is not None:  # real-time: the mapping thread takes it
             self._mapping.put(job)
         else:
             self._map(job)
         timings["mapping"] = (time.perf_counter() - t0) * 1e3
         extra: dict[str, Any] = {"keyframe_reason": why, "trial": res.trial_index,
                                  "trials_run": res.trials_run}
-        if self.visuals and "viewer" not in shed:
+        if self.visuals:
             extra.update(tracking_visuals(res, pyr, ref.tracker, flow, use_flow is not None))
         return FrameResult(
             index, timestamp, T_world_cam, "keyframe" if is_kf else "tracked",
@@ -317,23 +304,17 @@ class System:
         return ref
 
     def _request_flow(self, index: int, image: np.ndarray, ref: TrackingReference,
-                      T_pred: np.ndarray, flow: FlowField | None,
-                      shed: frozenset[str] = frozenset()) -> Any:
-        """Ask the flow worker for reference→frame flow (FlowNorm / FlowInit, no flow given,
-        flow not shed); else only have the frame encoded, in case it becomes a keyframe."""
-        wanted = flow is None and self.method in ("flownorm", "flowinit")
-        if wanted and "flow" in shed:
-            self.flow_shed += 1
-            wanted = False
-        if not wanted:
+                      T_pred: np.ndarray, flow: FlowField | None) -> Any:
+        """Ask the flow worker for reference→frame flow (FlowNorm / FlowInit, no flow given);
+        else only have the frame encoded, in case it becomes a keyframe."""
+        if flow is not None or self.method not in ("flownorm", "flowinit"):
             self.worker.submit(index, image, None)
             return None
         prior = None
         if self.cfg.flow.motion_prior:  # the flow the constant-motion prediction implies
             prior = MotionPrior.from_points(ref.tracker.points[0], T_pred, self.K,
                                             (self.width, self.height), self.cfg.flow.prior_cell_px)
-        return self.worker.submit(index, image, ref.frame_index, prior,
-                                  shift_search="shift_search" not in shed)
+        return self.worker.submit(index, image, ref.frame_index, prior)
 
     def _accept(self, shell: FrameShell, res: TrackResult) -> None:
         """Record a tracked frame and the RMSEs the next frames are judged against."""
@@ -362,20 +343,14 @@ class System:
     def _map(self, job: MappingJob) -> None:
         """Refine immature points with a tracked frame; make it a keyframe if asked."""
         f = job.frame
-        t0 = time.perf_counter()
-        self.mapper.trace_all(job.pyramid, f.T_world_cam, f.affine)
-        t1 = time.perf_counter()
-        self._map_ms["trace"].append((t1 - t0) * 1e3)
+        self.mapper.trace_all(job.pyramid, f.T_world_cam, f.affine, job.is_keyframe)
         if not job.is_keyframe:
             return
         kf = Keyframe(f.frame_index, f.timestamp, job.pyramid, f.T_world_cam, f.affine,
                       self.mapper.new_immature(job.pyramid))
         self._insert_keyframe(kf)
-        t2 = time.perf_counter()
-        self.mapper.refine(kf, job.ba_iterations)
-        self._map_ms["refine"].append((time.perf_counter() - t2) * 1e3)
+        self.mapper.refine(kf)
         self._publish_reference()
-        self._map_ms["keyframe"].append((time.perf_counter() - t1) * 1e3)
 
     def _drain(self) -> None:
         """Wait until the mapping thread has handled every queued frame."""
@@ -405,10 +380,9 @@ class System:
 
     def finish(self, status: str = "finished", error: str | None = None) -> dict[str, Any]:
         """Stop the threads, give the final keyframes and map to the sinks; return counters."""
-        map_error, skipped, most_waiting = None, 0, 0
+        map_error, skipped = None, 0
         if self._mapping is not None:
             map_error, skipped = self._mapping.close(), self._mapping.skipped
-            most_waiting = self._mapping.most_waiting
             self._mapping = None
         self.worker.close()
         if map_error is not None and status == "finished":
@@ -421,10 +395,6 @@ class System:
             "init_failures": self.init_failures,
             "flow_late": self.flow_late,
             "mapping_skipped": skipped,
-            "mapping_most_waiting": most_waiting,
-            "tracing_skipped": self.tracing_skipped,
-            "flow_shed": self.flow_shed,
-            "mapping_ms": {k: {"mean": float(np.mean(v)), "max": float(np.max(v)), "n": len(v)}
-                           for k, v in self._map_ms.items() if v},
+            "mapping_ms": self.mapper.timing_report(),
             "mode": self.cfg.system.mode,
         }

@@ -19,7 +19,7 @@ import pytest
 from flownorm_vo.backend.mapper import Mapper
 from flownorm_vo.config import load_config
 from flownorm_vo.datasets import DatasetOptions, open_dataset
-from flownorm_vo.degrade import SHED_STEPS, LoadShedder
+from flownorm_vo.degrade import SHED_STEPS, LoadShedder, apply
 from flownorm_vo.errors import ConfigError
 from flownorm_vo.flow.base import FlowField
 from flownorm_vo.run import make_flow_source
@@ -73,46 +73,39 @@ def _system(seq: Path, ds: Any, *overrides: str) -> System:
 
 
 class Spies:
-    """Counts the work each degradation step should skip."""
+    """Counts the work each degradation step should skip (from the first tracked frame)."""
 
     def reset(self) -> None:
-        self.flow_asked = self.shift_off = self.traced = 0
+        self.dis_calls = self.dis_shift_off = self.traced = 0
         self.ba_iterations = []
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
         from flownorm_vo.backend.optimizer import WindowBA
         from flownorm_vo.flow.dis import DisFlowSource
-        from flownorm_vo.flow.worker import FlowWorker
 
-        self.flow_asked = 0  # submissions with a reference keyframe (flow wanted)
-        self.shift_off = 0  # of those, how many asked DIS to skip the shift search
-        self.traced = 0
-        self.dis_shift_off = 0  # DIS calls told to skip it (through the flow worker)
+        self.dis_calls = 0  # DIS predictions run by the flow worker
+        self.dis_shift_off = 0  # of those, told to skip the shift search
+        self.traced = 0  # frames whose immature points were traced
         self.ba_iterations: list[int] = []
-        submit, predict = FlowWorker.submit, DisFlowSource.predict
-        trace_all, optimize = Mapper.trace_all, WindowBA.optimize
+        predict, trace = DisFlowSource.predict, Mapper.trace_all
+        optimize = WindowBA.optimize
         spies = self
-
-        def spy_submit(self: Any, frame_id: int, image: np.ndarray, ref: int | None,
-                       prior: Any = None, **kw: Any) -> Any:
-            spies.flow_asked += ref is not None
-            spies.shift_off += ref is not None and kw.get("shift_search") is False
-            return submit(self, frame_id, image, ref, prior, **kw)
 
         def spy_predict(self: Any, a: np.ndarray, b: np.ndarray, prior: Any = None,
                         shift_search: bool | None = None) -> FlowField:
+            spies.dis_calls += 1
             spies.dis_shift_off += shift_search is False
             return predict(self, a, b, prior, shift_search)
 
         def spy_trace(self: Any, *args: Any) -> None:
-            spies.traced += 1
-            trace_all(self, *args)
+            before = len(self.timings_ms["trace"])
+            trace(self, *args)
+            spies.traced += len(self.timings_ms["trace"]) - before
 
         def spy_optimize(self: Any, window: list[Any]) -> Any:
             spies.ba_iterations.append(self.settings.iterations)
             return optimize(self, window)
 
-        monkeypatch.setattr(FlowWorker, "submit", spy_submit)
         monkeypatch.setattr(DisFlowSource, "predict", spy_predict)
         monkeypatch.setattr(Mapper, "trace_all", spy_trace)
         monkeypatch.setattr(WindowBA, "optimize", spy_optimize)
@@ -123,16 +116,15 @@ def _run_shedding(seq: Path, monkeypatch: pytest.MonkeyPatch, shed: frozenset[st
     spies = Spies(monkeypatch)
     ds, frames = _frames(seq, n)
     system = _system(seq, ds)
-    system.visuals = True
     results = []
     try:
         for rec in frames:
             initialising = not system.initialized
-            system.shed = frozenset() if initialising else shed
+            apply(system, frozenset() if initialising else shed, 2, visuals=True)
             results.append(system.process(rec.index, rec.timestamp, rec.image,
                                           rec.exposure_ms))
             if initialising:
-                spies.reset()  # count from the first tracked frame on
+                spies.reset()
     finally:
         system.finish()
     return system, spies, results
@@ -164,19 +156,18 @@ def test_each_step_gives_way_and_tracking_goes_on(small_sequence: Path,
         assert all("points_uv" in r.extra for r in _tracked(base_res))
         assert not any("points_uv" in r.extra for r in tracked)
     elif step == "immature_tracing":
-        assert system.tracing_skipped == len(tracked) - n_kf > 0
-        assert spies.traced == n_kf < base.traced
+        assert base.traced >= len(_tracked(base_res)) - 1  # every frame, one may be stale
+        assert spies.traced == n_kf < base.traced  # keyframes only
     elif step == "ba_iterations":
         assert spies.ba_iterations and set(spies.ba_iterations) == {2}
         assert set(base.ba_iterations) == {6}
         assert system.mapper.ba.settings.iterations == 6  # restored after each call
     elif step == "shift_search":
-        assert base.shift_off == base.dis_shift_off == 0
-        assert spies.shift_off == spies.flow_asked == len(tracked)
-        assert spies.dis_shift_off == len(tracked)
+        assert base.dis_shift_off == 0 and base.dis_calls == len(_tracked(base_res))
+        assert spies.dis_shift_off == spies.dis_calls == len(tracked)
     elif step == "flow":
-        assert base.flow_asked >= len(_tracked(base_res))
-        assert spies.flow_asked == 0 and system.flow_shed == len(tracked)
+        assert base.dis_calls == len(_tracked(base_res))
+        assert spies.dis_calls == 0  # the flow worker is not even asked
         assert not any(r.flow_used for r in tracked)
         assert any(r.flow_used for r in _tracked(base_res))
 
@@ -204,11 +195,12 @@ def test_slow_mapper_never_blocks_tracking(small_sequence: Path,
             if r.status in ("tracked", "keyframe"):
                 waits.append(time.perf_counter() - t0)
             waiting.append(system._mapping.waiting())
+        most_waiting = system._mapping.most_waiting
     finally:
         counters = system.finish()
     assert system.losses == 0 and len(waits) >= 30
     assert statistics.median(waits) < 0.2  # well under one BA
-    assert max(waiting) <= 2 and counters["mapping_most_waiting"] <= 2
+    assert max(waiting) <= 2 and most_waiting <= 2
     assert counters["mapping_skipped"] > 0
 
 

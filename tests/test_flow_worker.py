@@ -131,3 +131,20 @@ def test_predict_only_source_and_clean_shutdown() -> None:
     assert threading.active_count() == before
     with pytest.raises(RuntimeError):
         w.submit(2, _img(1), 0)
+
+
+def test_flow_given_up_encodes_only_and_answers_at_once() -> None:
+    """worker.decode False (graceful degradation): the future holds None at once, the frame
+    is still encoded (it may become a keyframe), no flow is computed."""
+    src = SplitSource()
+    with FlowWorker(src, budget_ms=2000) as w:
+        w.wait(w.submit(0, _img(3), None))
+        w.promote(0)
+        w.decode = False
+        fut = w.submit(1, _img(7), 0)
+        assert fut.done() and fut.result() is None
+        w.promote(1)
+        w.decode = True
+        f = w.wait(w.submit(2, _img(10), 1))
+        assert f is not None and f.flow[0, 0, 0] == 3.0  # from keyframe 1, encoded anyway
+        assert w.delivered == 1 and src.encoded == [3.0, 7.0, 10.0]

@@ -53,3 +53,28 @@ def test_an_error_is_kept_for_the_tracking_thread_and_mapping_goes_on() -> None:
     assert mt.take_error() is None  # handed over once
     mt.put(_job(2, True))
     assert mt.close() is None and handled == [2]
+
+
+def test_the_inbox_stays_bounded_while_the_thread_is_busy() -> None:
+    """A slow keyframe: the tracker goes on putting frames; a new job replaces the waiting
+    non-keyframe ones, so at most one keyframe and one frame ever wait, and put never
+    blocks."""
+    started, release = threading.Event(), threading.Event()
+    handled: list[int] = []
+
+    def handle(job: MappingJob) -> None:
+        if job.frame.frame_index == 0:
+            started.set()
+            release.wait(10.0)
+        handled.append(job.frame.frame_index)
+
+    mt = MappingThread(handle)
+    mt.put(_job(0, True))
+    assert started.wait(10.0)
+    for index in range(1, 50):
+        mt.put(_job(index, index == 20))  # one more keyframe among them
+        assert mt.waiting() <= 2
+    release.set()
+    mt.drain()
+    assert handled == [0, 20, 49] and mt.most_waiting == 2 and mt.skipped == 47
+    assert mt.close() is None

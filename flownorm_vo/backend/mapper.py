@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -57,6 +58,13 @@ class Mapper:
         self.min_act_dist = 2.0
         self.map_points: list[np.ndarray] = []  # world points of keyframes that left
         self.ba: WindowBA | None = None
+        #: ms of the mapping work (either thread): ``trace`` per frame, ``refine`` (prune,
+        #: activate, window BA) per keyframe
+        self.timings_ms: dict[str, list[float]] = {"trace": [], "refine": []}
+        #: graceful degradation (:func:`flownorm_vo.degrade.apply`): frames other than
+        #: keyframes are traced, and the LM iterations of the window BA (None: all)
+        self.trace_frames = True
+        self.ba_iterations: int | None = None
 
     # ---------------------------------------------------------------- queries
     def n_active(self) -> int:
@@ -115,8 +123,13 @@ class Mapper:
         mask = self.selector.select(dx, dy, self.cfg.immature_density)
         return ImmaturePoints.from_selection(pyr.images[0], dx[0], dy[0], mask)
 
-    def trace_all(self, pyr: Pyramid, T_world_cam: np.ndarray, affine: np.ndarray) -> None:
-        """Trace the immature points of every window keyframe in a new frame."""
+    def trace_all(self, pyr: Pyramid, T_world_cam: np.ndarray, affine: np.ndarray,
+                  keyframe: bool = True) -> None:
+        """Trace the immature points of every window keyframe in a new frame (a frame that
+        is no keyframe only while :attr:`trace_frames`)."""
+        if not (keyframe or self.trace_frames):
+            return
+        t0 = time.perf_counter()
         T_cam_world = np.linalg.inv(T_world_cam)
         for kf in self.window:
             if len(kf.immature) == 0:
@@ -124,6 +137,7 @@ class Mapper:
             T = T_cam_world @ kf.T_world_cam
             alpha, beta = relative_affine(kf.affine, affine)
             trace(kf.immature, pyr.img3[0], self.K, T, (math.exp(alpha), beta))
+        self.timings_ms["trace"].append((time.perf_counter() - t0) * 1e3)
 
     def activate(self, newest: Keyframe) -> int:
         """Activate converged immature points, keeping DSO-like spacing in the newest KF."""
@@ -255,13 +269,20 @@ class Mapper:
                 best, best_score = kf, score
         return best
 
-    def refine(self, newest: Keyframe, ba_iterations: int | None = None) -> None:
+    def refine(self, newest: Keyframe) -> None:
         """Map a new keyframe (already inserted): move the points that left its view to the
         map, activate converged immature points, optimise the window (with at most
-        ``ba_iterations`` LM iterations, when given: graceful degradation)."""
+        :attr:`ba_iterations` LM iterations when set: graceful degradation)."""
+        t0 = time.perf_counter()
         self.prune_out_of_view(newest)
         self.activate(newest)
-        self.optimize(ba_iterations)
+        self.optimize(self.ba_iterations)
+        self.timings_ms["refine"].append((time.perf_counter() - t0) * 1e3)
+
+    def timing_report(self) -> dict[str, dict[str, float]]:
+        """Mean / max / count of :attr:`timings_ms` (summary.json ``mapping_ms``)."""
+        return {k: {"mean": float(np.mean(v)), "max": float(np.max(v)), "n": len(v)}
+                for k, v in self.timings_ms.items() if v}
 
     def optimize(self, iterations: int | None = None) -> None:
         """Window optimisation: photometric bundle adjustment (:mod:`flownorm_vo.backend`);
@@ -295,7 +316,6 @@ class MappingJob:
     frame: FrameShell
     pyramid: Pyramid
     is_keyframe: bool
-    ba_iterations: int | None = None  # fewer BA iterations (graceful degradation)
 
 
 class MappingThread:

@@ -65,6 +65,11 @@ class FlowWorker:
         self._closed = False
         self.late = 0
         self.cancelled = 0
+        #: graceful degradation (:func:`flownorm_vo.degrade.apply`), read at each submission:
+        #: ``decode`` False gives no flow (the frame is only encoded, the future holds None
+        #: at once), ``shift_search`` False skips DIS's second start
+        self.decode = True
+        self.shift_search = True
         self.delivered = 0
         self.encodes = 0
         self._thread = threading.Thread(target=self._loop, name="flow-worker", daemon=True)
@@ -73,19 +78,22 @@ class FlowWorker:
     # ---------------------------------------------------------------- caller side
 
     def submit(
-        self, frame_id: int, image: np.ndarray, reference_id: int | None, prior: Any = None,
-        shift_search: bool = True,
+        self, frame_id: int, image: np.ndarray, reference_id: int | None, prior: Any = None
     ) -> Future[FlowField | None]:
         """Encode ``image`` and, when ``reference_id`` is a cached keyframe, decode the
         reference→frame flow. The future holds the FlowField (None without reference).
 
         ``prior`` (a :class:`~flownorm_vo.flow.prior.MotionPrior`) goes to sources whose
-        ``predict`` takes one (DIS); the network source ignores it. ``shift_search`` False
-        skips DIS's second start for this frame (graceful degradation, :mod:`..degrade`).
+        ``predict`` takes one (DIS); the network source ignores it. See :attr:`decode` and
+        :attr:`shift_search` for what the degradation policy turns off.
         """
         if self._closed:
             raise RuntimeError("FlowWorker is closed")
         fut: Future[FlowField | None] = Future()
+        shift_search, given_up = self.shift_search, None
+        if reference_id is not None and not self.decode:  # flow given up: encode only
+            given_up, reference_id = Future(), None
+            given_up.set_result(None)
         with self._wake:
             kept: deque[Any] = deque()
             images: dict[int, np.ndarray] = {}
@@ -102,7 +110,7 @@ class FlowWorker:
             kept.append(("frame", frame_id, image, (reference_id, prior, shift_search), fut))
             self._tasks = kept
             self._wake.notify()
-        return fut
+        return fut if given_up is None else given_up
 
     def promote(self, frame_id: int) -> None:
         """Keep the features of an already submitted frame: it became a keyframe."""
@@ -232,7 +240,7 @@ class NoFlow:
     late = 0
 
     def submit(self, frame_id: int, image: np.ndarray, reference_id: int | None,
-               prior: Any = None, shift_search: bool = True) -> None:
+               prior: Any = None) -> None:
         return None
 
     def promote(self, frame_id: int) -> None:
