@@ -23,7 +23,9 @@ the frames in time, the next frame over the budget sheds it again). The steps:
     weights, no FlowInit pose); the flow worker only encodes it (in case it becomes a
     keyframe) and computes no flow.
 
-Deterministic playback (speed 0) never sheds anything, so runs stay reproducible.
+Only tracked frames move the level (an initialisation is slow whatever is shed), and the
+initialisation always gets its flow. Deterministic playback (speed 0) never sheds
+anything, so runs stay reproducible.
 """
 
 from __future__ import annotations
@@ -86,9 +88,12 @@ class LoadShedder:
 def apply(system: Any, shed: frozenset[str], ba_iterations: int, visuals: bool) -> None:
     """Put ``shed`` into effect for the system's next frame: every step's switch in one
     place (the viewer extras, the mapper's tracing and BA iterations, the flow worker's
-    shift search and flow). ``visuals``: whether the run wants viewer extras at all."""
+    shift search and flow). ``visuals``: whether the run wants viewer extras at all. The
+    initialisation always gets its flow (the flow initializer needs it; nothing there is
+    shed)."""
+    tracking = bool(system.initialized)
     system.visuals = visuals and "viewer" not in shed
     system.mapper.trace_frames = "immature_tracing" not in shed
     system.mapper.ba_iterations = ba_iterations if "ba_iterations" in shed else None
-    system.worker.shift_search = "shift_search" not in shed
-    system.worker.decode = "flow" not in shed
+    system.worker.shift_search = not (tracking and "shift_search" in shed)
+    system.worker.decode = not (tracking and "flow" in shed)
