@@ -62,9 +62,6 @@ class Playback:
         self.system = system
         self.cfg = cfg
         self.oracle = oracle
-        live = bool(getattr(frames, "live", False))
-        if (live or cfg.playback_speed > 0) and cfg.warm_up_frames > 0 and oracle is None:
-            frames = self._warm_up(frames, cfg.warm_up_frames, live)
         self.paced = PacedFrames(frames, cfg.playback_speed)
         self.shedder = (LoadShedder.from_order(cfg.degrade_order, cfg.degrade_budget_ms,
                                                cfg.degrade_recover)
@@ -73,8 +70,11 @@ class Playback:
         self.visuals = system.visuals  # what the run wants when nothing is shed
 
     def run(self) -> None:
-        """Process every frame the pacing hands over; exceptions propagate."""
+        """Process every frame the pacing hands over (after the warm-up, when paced);
+        exceptions propagate."""
         system, shedder, paced = self.system, self.shedder, self.paced
+        if paced.paced and self.cfg.warm_up_frames > 0 and self.oracle is None:
+            paced.source = self._warm_up(paced.source, self.cfg.warm_up_frames, paced.live)
         for item in paced:
             rec = item.frame
             self.done += item.dropped_before
