@@ -86,10 +86,11 @@ class Playback:
                 flow = self.oracle.flow(host, rec.index)
             system.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms, flow=flow)
             latency_ms = paced.posed(item)
-            if shedder is not None and system.initialized:  # tracked frames move the level
+            if shedder is not None:
                 if self.cfg.degrade_budget_ms <= 0 and math.isfinite(paced.period_ms):
                     shedder.budget_ms = paced.period_ms  # one frame period
-                shedder.update(latency_ms)
+                if system.initialized:  # tracked frames move the level
+                    shedder.update(latency_ms)
             self.done += 1
 
     def _warm_up(self, frames: Any, n: int, live: bool) -> Any:
