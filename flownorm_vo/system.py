@@ -241,7 +241,7 @@ class System:
         ref = self._current_reference()
         assert self._last is not None
         tries = trial_ladder(ref.T_world_ref, self._last, self._prelast,
-                             self.cfg.tracking.rotation_tries)
+                             self.cfg.tracking.rotation_tries, timestamp)
         fut = self._request_flow(index, image, ref, tries[0], flow)
         pyr = self._pyramid(image, timings)  # while the flow worker runs
         alpha0, beta0 = relative_affine(ref.affine, self._last.affine)
@@ -343,7 +343,7 @@ class System:
     def _map(self, job: MappingJob) -> None:
         """Refine immature points with a tracked frame; make it a keyframe if asked."""
         f = job.frame
-        self.mapper.trace_all(job.pyramid, f.T_world_cam, f.affine)
+        self.mapper.trace_all(job.pyramid, f.T_world_cam, f.affine, job.is_keyframe)
         if not job.is_keyframe:
             return
         kf = Keyframe(f.frame_index, f.timestamp, job.pyramid, f.T_world_cam, f.affine,
@@ -395,5 +395,6 @@ class System:
             "init_failures": self.init_failures,
             "flow_late": self.flow_late,
             "mapping_skipped": skipped,
+            "mapping_ms": self.mapper.timing_report(),
             "mode": self.cfg.system.mode,
         }

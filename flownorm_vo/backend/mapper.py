@@ -10,9 +10,11 @@ The state it works on is :mod:`flownorm_vo.state`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-import queue
 import threading
+import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -93,6 +95,13 @@ class Mapper:
         self.ba: WindowBA | None = None
         #: (newest keyframe index, BA depth ratio) per window optimisation: scale drift
         self.depth_ratios: list[tuple[int, float]] = []
+        #: ms of the mapping work (either thread): ``trace`` per frame, ``refine`` (prune,
+        #: activate, window BA) per keyframe
+        self.timings_ms: dict[str, list[float]] = {"trace": [], "refine": []}
+        #: graceful degradation (:func:`flownorm_vo.degrade.apply`): frames other than
+        #: keyframes are traced, and the LM iterations of the window BA (None: all)
+        self.trace_frames = True
+        self.ba_iterations: int | None = None
 
     # ---------------------------------------------------------------- queries
     def n_active(self) -> int:
@@ -151,8 +160,13 @@ class Mapper:
         mask = self.selector.select(dx, dy, self.cfg.immature_density)
         return ImmaturePoints.from_selection(pyr.images[0], dx[0], dy[0], mask)
 
-    def trace_all(self, pyr: Pyramid, T_world_cam: np.ndarray, affine: np.ndarray) -> None:
-        """Trace the immature points of every window keyframe in a new frame."""
+    def trace_all(self, pyr: Pyramid, T_world_cam: np.ndarray, affine: np.ndarray,
+                  keyframe: bool = True) -> None:
+        """Trace the immature points of every window keyframe in a new frame (a frame that
+        is no keyframe only while :attr:`trace_frames`)."""
+        if not (keyframe or self.trace_frames):
+            return
+        t0 = time.perf_counter()
         T_cam_world = np.linalg.inv(T_world_cam)
         for kf in self.window:
             if len(kf.immature) == 0:
@@ -160,6 +174,7 @@ class Mapper:
             T = T_cam_world @ kf.T_world_cam
             alpha, beta = relative_affine(kf.affine, affine)
             trace(kf.immature, pyr.img3[0], self.K, T, (math.exp(alpha), beta))
+        self.timings_ms["trace"].append((time.perf_counter() - t0) * 1e3)
 
     def activate(self, newest: Keyframe) -> int:
         """Activate converged immature points, keeping DSO-like spacing in the newest KF."""
@@ -412,19 +427,34 @@ class Mapper:
 
     def refine(self, newest: Keyframe) -> None:
         """Map a new keyframe (already inserted): move the points that left its view to the
-        map, activate converged immature points, optimise the window."""
+        map, activate converged immature points, optimise the window (with at most
+        :attr:`ba_iterations` LM iterations when set: graceful degradation)."""
+        t0 = time.perf_counter()
         self.prune_out_of_view(newest)
         self.activate(newest)
-        self.optimize()
+        self.optimize(self.ba_iterations)
+        self.timings_ms["refine"].append((time.perf_counter() - t0) * 1e3)
 
-    def optimize(self) -> None:
-        """Window optimisation: photometric bundle adjustment (:mod:`flownorm_vo.backend`)."""
+    def timing_report(self) -> dict[str, dict[str, float]]:
+        """Mean / max / count of :attr:`timings_ms` (summary.json ``mapping_ms``)."""
+        return {k: {"mean": float(np.mean(v)), "max": float(np.max(v)), "n": len(v)}
+                for k, v in self.timings_ms.items() if v}
+
+    def optimize(self, iterations: int | None = None) -> None:
+        """Window optimisation: photometric bundle adjustment (:mod:`flownorm_vo.backend`);
+        ``iterations`` caps the LM iterations of this call."""
         if not self.cfg.bundle_adjustment:
             return
         if self.ba is None:
             self.ba = WindowBA(self.cfg, self.K)
+        full = self.ba.settings
+        if iterations is not None and iterations < full.iterations:
+            self.ba.settings = dataclasses.replace(full, iterations=iterations)
         n_before = [len(kf.active) for kf in self.window]
-        res = self.ba.optimize(self.window)
+        try:
+            res = self.ba.optimize(self.window)
+        finally:
+            self.ba.settings = full
         for kf, n in zip(self.window, n_before, strict=True):
             kf.points_out += max(n - len(kf.active), 0)  # dropped by the BA
         if res is not None:
@@ -450,24 +480,48 @@ class MappingJob:
 
 
 class MappingThread:
-    """DSO's mapping thread (real-time mode): runs ``handle`` on the queued jobs in order —
-    keyframes always, of the other frames only the newest waiting — and keeps an
-    exception for the tracking thread to raise (:meth:`take_error`)."""
+    """DSO's mapping thread (real-time mode): runs ``handle`` on the waiting jobs in order —
+    keyframes always, of the other frames only the newest — and keeps an exception for
+    the tracking thread to raise (:meth:`take_error`).
+
+    Its inbox is bounded: a new job replaces every waiting non-keyframe job (counted in
+    :attr:`skipped`; it traces the immature points in a newer frame), keyframes are never
+    replaced, and the tracker makes no new keyframe while one waits
+    (``System._kf_pending``), so at most one keyframe and one other frame wait
+    (:attr:`most_waiting`). :meth:`put` never blocks.
+    """
 
     def __init__(self, handle: Callable[[MappingJob], None]) -> None:
         self._handle = handle
-        self._jobs: queue.Queue[MappingJob | None] = queue.Queue()
+        self._cv = threading.Condition()
+        self._jobs: deque[MappingJob | None] = deque()
+        self._busy = False
         self._error: BaseException | None = None
-        self.skipped = 0  # frames not traced because a newer one waited
+        self.skipped = 0  # frames not traced because a newer one came
+        self.most_waiting = 0
         self._thread = threading.Thread(target=self._loop, name="mapping", daemon=True)
         self._thread.start()
 
-    def put(self, job: MappingJob) -> None:
-        self._jobs.put(job)
+    def put(self, job: MappingJob | None) -> None:
+        """Queue ``job`` (None: stop once the waiting keyframes are handled)."""
+        with self._cv:
+            kept = deque(j for j in self._jobs if j is None or j.is_keyframe)
+            self.skipped += len(self._jobs) - len(kept)
+            kept.append(job)
+            self._jobs = kept
+            self.most_waiting = max(self.most_waiting, len(kept))
+            self._cv.notify_all()
+
+    def waiting(self) -> int:
+        """Jobs waiting now (≤ 2, see the class docstring)."""
+        with self._cv:
+            return len(self._jobs)
 
     def drain(self) -> None:
-        """Wait until every queued job has been handled."""
-        self._jobs.join()
+        """Wait until every waiting job has been handled."""
+        with self._cv:
+            while self._jobs or self._busy:
+                self._cv.wait()
 
     def take_error(self) -> BaseException | None:
         """The exception a job raised (once), or None."""
@@ -475,23 +529,25 @@ class MappingThread:
         return exc
 
     def close(self) -> BaseException | None:
-        """Handle what is queued, stop the thread; return a job's exception, if any."""
-        self._jobs.put(None)
+        """Handle the waiting keyframes, stop the thread; return a job's exception, if any."""
+        self.put(None)
         self._thread.join(timeout=120.0)
         return self.take_error()
 
     def _loop(self) -> None:
         while True:
-            job = self._jobs.get()
+            with self._cv:
+                while not self._jobs:
+                    self._cv.wait()
+                job = self._jobs.popleft()
+                self._busy = job is not None
             if job is None:
-                self._jobs.task_done()
                 return
             try:
-                if not job.is_keyframe and not self._jobs.empty():
-                    self.skipped += 1  # a newer frame waits: trace with that one
-                else:
-                    self._handle(job)
+                self._handle(job)
             except BaseException as exc:  # surfaces in the tracking thread
                 self._error = exc
             finally:
-                self._jobs.task_done()
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()
