@@ -60,6 +60,7 @@ from flownorm_vo.backend.window import (
     write_back,
 )
 from flownorm_vo.geometry.lie import se3_exp
+from flownorm_vo.interrupt import checkpoint, sigint_test_point
 
 log = logging.getLogger(__name__)
 
@@ -251,6 +252,8 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
     it = 0
     t_solve = t_lin = 0.0
     for it in range(1, settings.iterations + 1):  # noqa: B007
+        checkpoint()  # Ctrl-C stops between LM iterations (flownorm_vo.interrupt)
+        sigint_test_point("ba")
         t0 = time.perf_counter()
         x_F, x_d = solve_step(prob, lin, lam, prior, settings.scale_gauge,
                               marg_prior=mp, gauge=gauge)
@@ -259,6 +262,7 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
             continue
         T, aff, d = apply_step(prob, x_F, x_d)
         t1 = time.perf_counter()
+        sigint_test_point("kernel")
         trial = linearize(prob, settings.huber, True, T, aff, d, affine_prior=prior)
         t2 = time.perf_counter()
         t_solve += t1 - t0

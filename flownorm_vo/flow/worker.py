@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from flownorm_vo.flow.base import FlowField
+from flownorm_vo.interrupt import sigint_test_point
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +148,7 @@ class FlowWorker:
             if fut.set_running_or_notify_cancel() is False:
                 continue
             try:
+                sigint_test_point("flow")
                 features = self._encode(image)
                 with self._lock:
                     self._recent[frame_id] = features
