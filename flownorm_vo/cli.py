@@ -12,6 +12,7 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -34,6 +35,17 @@ def _add_viewer_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+# Shown by ``run --help``; tests/test_cli.py checks them against the Config defaults.
+RUN_DEFAULTS = {"method": "flownorm", "flow": "dis", "out": "runs/latest"}
+
+
+def preset_names() -> list[str]:
+    """Renderer presets (configs/synth/*.yaml of the checkout or the installed package)."""
+    here = Path(__file__).resolve()
+    dirs = (here.parents[1] / "configs" / "synth", here.parent / "configs" / "synth")
+    return sorted({p.stem for d in dirs if d.is_dir() for p in d.glob("*.yaml")})
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every command (standard library only)."""
     parser = argparse.ArgumentParser(
@@ -49,25 +61,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     p.add_argument("--frames", type=int, default=None, help="number of frames to render")
     p.add_argument("--seed", type=int, default=0, help="scene and trajectory seed")
-    p.add_argument("--preset", default="handheld_room", help="renderer preset")
+    p.add_argument("--preset", default="handheld_room",
+                   help="renderer preset (default: handheld_room; see synth --help)")
     _add_viewer_arg(p)
     _add_config_args(p)
 
     p = sub.add_parser("run", help="run the VO on a dataset folder")
     p.add_argument("path", help="TUM-MonoVO, ICL-NUIM or image folder (with calibration.yaml)")
-    p.add_argument("--out", default=None, help="output folder (default: output.out_dir)")
-    p.add_argument("--method", choices=("dso", "flowinit", "flownorm"), help="tracking method")
-    p.add_argument("--flow", choices=("network", "dis", "oracle", "none"), help="flow source")
-    p.add_argument("--skip", type=int, help="keep every k-th frame")
-    p.add_argument("--start", type=int, help="first frame index")
-    p.add_argument("--end", type=int, help="stop before this frame index")
-    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--out", default=None, help=f"output folder (default: output.out_dir, "
+                   f"{RUN_DEFAULTS['out']})")
+    p.add_argument("--method", choices=("dso", "flowinit", "flownorm"),
+                   help=f"tracking method (default: {RUN_DEFAULTS['method']})")
+    p.add_argument("--flow", choices=("network", "dis", "oracle", "none"),
+                   help=f"flow source (default: {RUN_DEFAULTS['flow']}; oracle needs rendered "
+                   "depth maps, see synth --write-depth)")
+    p.add_argument("--skip", type=int, help="keep every k-th frame (default: 1)")
+    p.add_argument("--start", type=int, help="first frame index (default: 0)")
+    p.add_argument("--end", type=int, help="stop before this frame index (default: the end)")
+    p.add_argument("--max-frames", type=int, help="stop after this many frames (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_viewer_arg(p)
     _add_config_args(p)
 
-    p = sub.add_parser("synth", help="render a synthetic sequence in the TUM-MonoVO layout")
-    p.add_argument("--preset", default="handheld_room", help="preset name or YAML path")
+    presets = ", ".join(preset_names()) or "none found"
+    p = sub.add_parser("synth", help="render a synthetic sequence in the TUM-MonoVO layout",
+                       epilog=f"presets: {presets}")
+    p.add_argument("--preset", default="handheld_room",
+                   help=f"preset name or YAML path (default: handheld_room; one of {presets})")
+    p.add_argument("--write-depth", action="store_true",
+                   help="also write depth/NNNNN.npy per frame (needed by run --flow oracle)")
     p.add_argument("--frames", type=int, default=None, help="number of frames (preset default)")
     p.add_argument("--seed", type=int, default=None, help="seed (preset default)")
     p.add_argument("--out", required=True, help="output folder")
@@ -77,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="score a trajectory against ground truth")
     p.add_argument("trajectory", help="estimated trajectory (TUM format) or a run folder")
-    p.add_argument("--gt", required=True, help="ground-truth trajectory (TUM format)")
+    p.add_argument("--gt", help="ground-truth trajectory (TUM format; default: the run "
+                   "folder's groundtruth.txt)")
     p.add_argument("--json", dest="json_out", metavar="FILE", help="also write the metrics as JSON")
     p.add_argument("--plots", metavar="DIR", help="write trajectory and error plots (PNG) to "
                    "DIR (default: into the run folder when given one)")
@@ -141,6 +164,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("flownorm-vo: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # an unexpected bug: still one line unless --debug
+        from flownorm_vo.interrupt import caused_by_interrupt
+
+        if caused_by_interrupt(exc):  # SIGINT surfacing inside a C call (numba dispatcher)
+            print("flownorm-vo: interrupted", file=sys.stderr)
+            return 130
         if args.debug:
             raise
         print(

@@ -21,10 +21,11 @@ def _load(args: argparse.Namespace) -> Config:
                       ("max_frames", "dataset.max_frames")):
         value = getattr(args, attr, None)
         if value is not None:
-            flags.append(f"{key}={value}")
+            flags.append((f"{key}={value}", "--" + attr.replace("_", "-")))
     if getattr(args, "out", None) and args.command == "run":
-        flags.append(f"output.out_dir={args.out}")
-    return load_config(getattr(args, "config", None), [*flags, *getattr(args, "overrides", [])])
+        flags.append((f"output.out_dir={args.out}", "--out"))
+    return load_config(getattr(args, "config", None), getattr(args, "overrides", []),
+                       flags=flags)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -61,7 +62,30 @@ def _print_summary(summary: dict[str, Any], out_dir: str | Path) -> None:
     if "ate_rmse" in metrics:
         print(f"ATE (Sim3) {metrics['ate_rmse']:.4f} = {metrics['ate_percent']:.2f} % of "
               f"{metrics['gt_length']:.2f} trajectory length; e_align {metrics['e_align']:.4f}")
+    table = format_timing_table(summary)
+    if table:
+        print(table)
     print(f"results in {out_dir}")
+
+
+# stage names of FrameResult.timings_ms, in the order a frame runs them
+_STAGE_ORDER = ("pyramid", "features", "flow_wait", "init", "track", "mapping", "frame")
+
+
+def format_timing_table(summary: dict[str, Any]) -> str:
+    """Per-stage timing of a run as DSO prints it at the end: ms per frame of the run (the
+    stage's share of the frame rate) and ms per call on the frames the stage ran on."""
+    means = summary.get("timing_ms_per_frame") or {}
+    counts = summary.get("timing_frames") or {}
+    frames = summary.get("frames") or 0
+    if not means or not frames:
+        return ""
+    stages = [k for k in _STAGE_ORDER if k in means] + sorted(set(means) - set(_STAGE_ORDER))
+    lines = [f"{'stage':<10} {'ms/frame':>9} {'ms/call':>9} {'calls':>6}"]
+    for k in stages:
+        n = int(counts.get(k, frames))
+        lines.append(f"{k:<10} {means[k] * n / frames:9.1f} {means[k]:9.1f} {n:6d}")
+    return "\n".join(lines)
 
 
 def cmd_config(args: argparse.Namespace) -> int:
@@ -96,6 +120,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from flownorm_vo.synth import load_preset, render_sequence
 
     cfg = load_preset(args.preset)
+    if args.write_depth:
+        cfg.output.write_depth = True
     info = render_sequence(cfg, args.out, frames=args.frames, seed=args.seed)
     print(f"rendered {info.n_frames} frames ({info.width}x{info.height}) to {args.out}")
     return 0
@@ -121,6 +147,29 @@ def _read_estimate(path: str) -> Any:
     return read_tum(p)
 
 
+def ground_truth_warnings(est: Any, gt: Any, max_diff: float) -> list[str]:
+    """Signs that ``gt`` belongs to another sequence: few estimated stamps find a GT row
+    (the time ranges barely overlap), or the GT spans a very different duration."""
+    from flownorm_vo.trajectory import associate
+
+    out = []
+    if len(est) == 0:
+        return out
+    ia, _ = associate(est.timestamps, gt.timestamps, max_diff)
+    share = len(ia) / len(est)
+    if share < 0.5:
+        out.append(f"only {len(ia)} of {len(est)} estimated poses have a ground-truth time "
+                   f"within {max_diff} s (estimate {est.timestamps[0]:.3f}..."
+                   f"{est.timestamps[-1]:.3f} s, ground truth {gt.timestamps[0]:.3f}..."
+                   f"{gt.timestamps[-1]:.3f} s): is it the ground truth of this sequence?")
+    span_est = float(est.timestamps[-1] - est.timestamps[0])
+    span_gt = float(gt.timestamps[-1] - gt.timestamps[0])
+    if span_est > 0 and span_gt > 2.0 * span_est * 1.5 and share >= 0.5:
+        out.append(f"covers {span_gt:.1f} s but the estimate only {span_est:.1f} s "
+                   "(a partial run is fine; a different sequence is not)")
+    return out
+
+
 def evaluate_files(est_path: str, gt_path: str, cfg: Config) -> dict[str, Any]:
     """ATE, RPE and the TUM-MonoVO alignment error of one estimate against ground truth."""
     import numpy as np
@@ -139,6 +188,7 @@ def evaluate_files(est_path: str, gt_path: str, cfg: Config) -> dict[str, Any]:
     valid = gt.valid_mask()
     if not valid.any():
         raise InputError(gt_path, "ground truth has no valid (non-NaN) rows")
+    warnings = ground_truth_warnings(est, gt, cfg.evaluation.max_time_diff)
     gt_valid = gt.subset(np.flatnonzero(valid))
     ev = cfg.evaluation
     out: dict[str, Any] = {"estimate": str(est_path), "ground_truth": str(gt_path)}
@@ -147,6 +197,8 @@ def evaluate_files(est_path: str, gt_path: str, cfg: Config) -> dict[str, Any]:
         res = ate(est, gt_valid, align=ev.align, max_diff=ev.max_time_diff)
     except ValueError as exc:  # too few poses associate: the files do not belong together
         raise InputError(est_path, f"cannot be scored against {gt_path}: {exc}") from None
+    for text in warnings:  # scored, but maybe against the wrong sequence
+        print(f"flownorm-vo: warning: {gt_path}: {text}", file=sys.stderr)
     length = trajectory_length(gt_valid)
     out["ate_rmse"] = res.rmse
     out["ate_matched"] = res.n
@@ -173,6 +225,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     an explicit ``--plots`` is an error, the run-folder default only a warning.
     """
     cfg = _load(args)
+    if args.gt is None:
+        args.gt = _run_ground_truth(args.trajectory)
     metrics = evaluate_files(args.trajectory, args.gt, cfg)
     width = max(len(k) for k in metrics)
     for k, v in metrics.items():
@@ -187,6 +241,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if plots_dir is not None:
         _write_plots(args.trajectory, args.gt, Path(plots_dir), cfg, explicit)
     return 0
+
+
+def _run_ground_truth(trajectory: str) -> str:
+    """The ground truth a run folder stored (``groundtruth.txt``), for ``eval RUN``."""
+    from flownorm_vo.run import GROUND_TRUTH_FILE
+
+    p = Path(trajectory)
+    run = p if p.is_dir() else p.parent
+    gt = run / GROUND_TRUTH_FILE
+    if not gt.is_file():
+        raise InputError(run, f"no --gt given and no {GROUND_TRUTH_FILE} here (the run's "
+                         "dataset has no ground truth, or the run predates it)")
+    return str(gt)
 
 
 def _write_plots(est_path: str, gt_path: str, out_dir: Path, cfg: Config,
@@ -229,6 +296,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     for k, v in summary.items():
         text = f"{v:.6g}" if isinstance(v, float) else str(v)
         print(f"{k}: {text}")
+    run_summary = Path(summary["results"]) / "summary.json"
+    if run_summary.is_file():
+        table = format_timing_table(json.loads(run_summary.read_text()))
+        if table:
+            print(table)
     sys.stdout.flush()
     return 0
 

@@ -28,6 +28,7 @@ from flownorm_vo.errors import ConfigError
 from flownorm_vo.frontend.initializer import InitializerConfig
 from flownorm_vo.frontend.keyframes import KeyframePolicyConfig
 from flownorm_vo.frontend.tracker import TrackerConfig
+from flownorm_vo.yaml_io import YamlLoader, yaml_load
 
 T = TypeVar("T")
 
@@ -225,6 +226,104 @@ class Config:
     seed: int = option(0, "seed of every random choice of a run", low=0)
 
 
+# Meaning of the keys whose dataclasses live beside their algorithm (frontend/) and carry
+# no ``option`` metadata; ``config_reference`` falls back to this table, and a test checks
+# that every key of the tree has a meaning.
+FIELD_HELP: dict[str, str] = {
+    "tracker.huber_threshold": "Huber threshold of the photometric residuals, intensity units "
+    "(DSO setting_huberTH)",
+    "tracker.cutoff_threshold": "residuals above this saturate to it (DSO setting_coarseCutoffTH)",
+    "tracker.cutoff_saturation_fraction": "while more than this share of residuals saturates, "
+    "the cutoff is doubled and the level re-evaluated (DSO 0.6)",
+    "tracker.max_cutoff_repeat": "most doublings of the cutoff per evaluation",
+    "tracker.max_iterations": "LM iterations per pyramid level, level 0 (finest) first; a YAML "
+    "list, e.g. [10, 20, 50, 50, 50]",
+    "tracker.lambda_init": "starting LM damping of each level",
+    "tracker.lambda_accept": "LM damping factor after an accepted step (DSO 0.5)",
+    "tracker.lambda_reject": "LM damping factor after a rejected step (DSO 4)",
+    "tracker.lambda_extrapolation_limit": "floor of the LM damping (DSO "
+    "lambdaExtrapolationLimit)",
+    "tracker.increment_break": "a level stops once the step norm is at most this",
+    "tracker.abort_factor": "a trial pose is abandoned when a level's RMSE exceeds this times "
+    "the best trial's RMSE on that level",
+    "tracker.retrack_threshold": "stop trying further poses once the level-0 RMSE is below this "
+    "times the last frame's RMSE (DSO setting_reTrackThreshold)",
+    "tracker.scale_translation": "parameter scaling of the translation (DSO SCALE_XI_ROT acts on "
+    "it)",
+    "tracker.scale_rotation": "parameter scaling of the rotation (DSO SCALE_XI_TRANS)",
+    "tracker.scale_affine_a": "parameter scaling of the affine brightness a (DSO SCALE_A)",
+    "tracker.scale_affine_b": "parameter scaling of the affine brightness b (DSO SCALE_B)",
+    "tracker.optimize_affine_a": "estimate the affine brightness factor a per frame",
+    "tracker.optimize_affine_b": "estimate the affine brightness offset b per frame",
+    "tracker.max_affine_a": "a trial fails when |a| exceeds this",
+    "tracker.max_affine_b": "a trial fails when |b| exceeds this (intensity units)",
+    "tracker.flownorm_levels": "FlowNorm weights this many coarsest levels when a flow is given",
+    "tracker.point_margin": "reference points keep at least this distance (px) from the level "
+    "border",
+    "initializer.method": "flow (two-view geometry from optical flow, then photometric "
+    "refinement) or coarse (DSO's coarse initializer)",
+    "initializer.n_levels": "pyramid levels of the initializer (null: DSO's level count)",
+    "initializer.huber": "Huber threshold of the initializer's residuals (intensity units)",
+    "initializer.max_frames": "frames after the first before the initializer gives up and "
+    "re-seeds",
+    "initializer.max_wait_frames": "flow initializer: frames it keeps waiting for enough RANSAC "
+    "inliers before it reports a failure",
+    "initializer.max_rmse": "level-0 pattern RMSE above which an initialisation is a failure",
+    "initializer.optimize_affine": "estimate the affine brightness between the two frames "
+    "(false: calibrated irradiance, as DSO mode 0)",
+    "initializer.seed": "seed of the initializer's random choices (RANSAC, point selection)",
+    "initializer.densities": "coarse: points per level as a fraction of W0·H0 (DSO "
+    "0.03, 0.05, 0.15, 0.5, 1)",
+    "initializer.min_gradient": "coarse: |∇I| floor of the coarser levels' point selection",
+    "initializer.iterations": "coarse: LM iterations per level (DSO 5, 5, 10, 30, 50)",
+    "initializer.alpha_w": "coarse: weight of the inverse-depth regulariser α_W (DSO 150²)",
+    "initializer.alpha_k": "coarse: translation threshold α_K of the regulariser switch "
+    "(DSO 2.5²)",
+    "initializer.coupling_weight": "coarse: weight coupling a point to its neighbours' mean "
+    "inverse depth",
+    "initializer.reg_weight": "coarse: weight of the neighbour regularisation (DSO 0.8)",
+    "initializer.n_neighbours": "coarse: neighbours per point in the regulariser",
+    "initializer.max_pixel_step": "coarse: largest pixel step that counts as converged (px)",
+    "initializer.frames_after_snap": "coarse: frames the initializer keeps refining after the "
+    "translation first exceeds α_K",
+    "initializer.min_good_fraction": "coarse: share of level-0 points that must stay valid",
+    "initializer.flow_points": "flow: level-0 points wanted for the two-view geometry",
+    "initializer.ransac_threshold_px": "flow: RANSAC inlier threshold (px)",
+    "initializer.ransac_prob": "flow: RANSAC confidence",
+    "initializer.min_inliers": "flow: fewest RANSAC inliers of an accepted pose",
+    "initializer.min_inlier_fraction": "flow: fewest inliers as a share of the matched points",
+    "initializer.min_parallax_deg": "flow: median parallax (degrees) needed before initialising",
+    "initializer.refine_levels": "flow: pyramid levels of the photometric refinement, coarse to "
+    "fine",
+    "initializer.refine_iterations": "flow: LM iterations per refinement level",
+    "initializer.flow_prior_weight": "flow: coupling of each inverse depth to its triangulated "
+    "value",
+    "initializer.n_candidates": "flow: best MSAC pose hypotheses refined photometrically (lowest "
+    "RMSE wins; 1 trusts the geometric ranking)",
+    "initializer.max_refine_change": "flow: drop points whose refined inverse depth moved more "
+    "than this fraction from the triangulated seed",
+    "initializer.ambiguity_margin": "flow: wait while another hypothesis within this relative "
+    "MSAC margin differs by more than the two angles below",
+    "initializer.ambiguity_rot_deg": "flow: rotation difference (degrees) of an ambiguous "
+    "hypothesis",
+    "initializer.ambiguity_tdir_deg": "flow: translation-direction difference (degrees) of an "
+    "ambiguous hypothesis",
+    "keyframes.weight_translation": "weight of the translation-only optical flow in the "
+    "keyframe score (DSO setting_maxShiftWeightT, 0.04·(W+H))",
+    "keyframes.weight_rotation": "weight of the rotation-only flow (DSO "
+    "setting_maxShiftWeightR)",
+    "keyframes.weight_rotation_translation": "weight of the full-motion flow (DSO "
+    "setting_maxShiftWeightRT, 0.02·(W+H))",
+    "keyframes.weight_affine": "weight of |log a| of the brightness change (DSO "
+    "setting_maxAffineWeight)",
+    "keyframes.global_weight": "multiplies the whole score (DSO setting_kfGlobalWeight; lower: "
+    "fewer keyframes)",
+    "keyframes.residual_factor": "a frame whose RMSE exceeds this times the keyframe's first "
+    "RMSE becomes a keyframe (DSO 2)",
+    "keyframes.max_interval": "a keyframe at least every this many frames (0: off)",
+}
+
+
 # --------------------------------------------------------------------------------------
 # loading and validation
 # --------------------------------------------------------------------------------------
@@ -273,7 +372,10 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
         return from_dict(tp, value, source=source, prefix=key)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{_where(key, source)} must be {_type_name(tp)}, got {value!r}")
+            hint = f" (a YAML list, e.g. [{value}, {value}])" if isinstance(value, (int, float)) \
+                else ""
+            raise ConfigError(
+                f"{_where(key, source)} must be {_type_name(tp)}, got {value!r}{hint}")
         args = typing.get_args(tp)
         inner = args[0] if args else Any
         items = [_coerce(v, inner, f"{key}[{i}]", source) for i, v in enumerate(value)]
@@ -321,6 +423,17 @@ def _check_constraints(value: Any, meta: Mapping[str, Any], key: str, source: st
             raise ConfigError(f"{_where(key, source)} is {v!r}; allowed range: [{lo}, {hi}]")
 
 
+def _suggest(name: str, known: list[str], prefix: str) -> str:
+    """``did you mean 'x'?`` for a close match, else the list of known keys."""
+    import difflib
+
+    close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+    if close:
+        full = f"{prefix}.{close[0]}" if prefix else close[0]
+        return f"did you mean '{full}'?"
+    return "known keys here: " + ", ".join(known)
+
+
 def from_dict(cls: type[T], data: Mapping[str, Any], source: str = "", prefix: str = "") -> T:
     """Build and validate the dataclass ``cls`` from a (possibly partial) mapping.
 
@@ -334,8 +447,8 @@ def from_dict(cls: type[T], data: Mapping[str, Any], source: str = "", prefix: s
     unknown = [k for k in data if k not in fields]
     if unknown:
         key = f"{prefix}.{unknown[0]}" if prefix else str(unknown[0])
-        allowed = ", ".join(sorted(fields))
-        raise ConfigError(f"unknown key {_where(key, source)}; known keys here: {allowed}")
+        raise ConfigError(f"unknown key {_where(key, source)}; "
+                          + _suggest(str(unknown[0]), sorted(fields), prefix))
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
         key = f"{prefix}.{name}" if prefix else name
@@ -379,7 +492,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     if not p.is_file():
         raise ConfigError(f"{p}: config file not found")
     try:
-        data = yaml.safe_load(p.read_text())
+        data = yaml_load(p.read_text())
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = f":{mark.line + 1}" if mark is not None else ""
@@ -400,7 +513,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not key or any(not part for part in key.split(".")):
         raise ConfigError(f"override '{text}' has an empty key")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = yaml_load(raw) if raw.strip() else ""
     except yaml.YAMLError as exc:
         raise ConfigError(f"override '{text}': value is not valid YAML") from exc
     return key.split("."), value
@@ -444,21 +557,69 @@ def load_config(
     path: str | Path | None = None,
     overrides: Iterable[str] = (),
     cls: type[T] = Config,  # type: ignore[assignment]
+    flags: Sequence[tuple[str, str]] = (),
 ) -> T:
-    """Defaults ← YAML file ← dotted overrides, validated into ``cls``.
+    """Defaults ← YAML file ← command flags ← dotted overrides, validated into ``cls``.
 
-    Errors from the file name the file; errors from overrides say ``--set``.
+    ``flags``: ``(key=value, flag name)`` pairs a command derives from its own options
+    (``--skip 4`` → ``("dataset.skip=4", "--skip")``). Errors from the file name the file,
+    errors from a flag name that flag, errors from overrides say ``--set``.
     """
     data: dict[str, Any] = {}
     source = ""
     if path is not None:
         data = read_yaml(path)
         source = str(path)
-        from_dict(cls, data, source=source)  # report file errors against the file
+        try:
+            from_dict(cls, data, source=source)  # report file errors against the file
+        except ConfigError as exc:
+            raise _with_line(exc, Path(path)) from None
+    for text, flag in flags:
+        data = apply_overrides(data, [text])
+        source = flag
+        from_dict(cls, data, source=flag)  # report a bad flag value against the flag
     overrides = list(overrides)
     if overrides:
         return from_dict(cls, apply_overrides(data, overrides), source="--set")
     return from_dict(cls, data, source=source)
+
+
+def key_lines(text: str) -> dict[str, int]:
+    """1-based line of every dotted key of a YAML mapping (``{}`` if it does not compose)."""
+    try:
+        root = yaml.compose(text, Loader=YamlLoader)
+    except yaml.YAMLError:
+        return {}
+    lines: dict[str, int] = {}
+
+    def walk(node: Any, prefix: str) -> None:
+        if not isinstance(node, yaml.MappingNode):
+            return
+        for k, v in node.value:
+            key = f"{prefix}.{k.value}" if prefix else str(k.value)
+            lines[key] = k.start_mark.line + 1
+            walk(v, key)
+
+    walk(root, "")
+    return lines
+
+
+def _with_line(exc: ConfigError, path: Path) -> ConfigError:
+    """``exc`` with ``(from FILE)`` turned into ``(from FILE:LINE)`` of the key it names."""
+    import re
+
+    msg = str(exc)
+    tag = f"(from {path})"
+    m = re.search(r"'([^']+)' " + re.escape(tag), msg)
+    if m is None:
+        return exc
+    lines = key_lines(path.read_text())
+    key = re.sub(r"\[\d+\]", "", m.group(1))
+    while key and key not in lines:
+        key = key.rpartition(".")[0]
+    if not key:
+        return exc
+    return ConfigError(msg.replace(tag, f"(from {path}:{lines[key]})"))
 
 
 def merge_dicts(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
@@ -486,7 +647,7 @@ def config_reference(cls: type = Config, prefix: str = "") -> list[tuple[str, st
             rows.extend(config_reference(tp, key))
             continue
         default = f.default if f.default is not _MISSING else f.default_factory()  # type: ignore[misc]
-        help_text = f.metadata.get("help", "")
+        help_text = f.metadata.get("help", "") or FIELD_HELP.get(key, "")
         extra = []
         if f.metadata.get("choices"):
             extra.append("one of " + ", ".join(str(c) for c in f.metadata["choices"]))

@@ -1,7 +1,8 @@
 """Run the VO on a dataset folder: the frame loop, its sinks, and the final scoring.
 
 Used by ``flownorm-vo run`` and ``flownorm-vo demo``. Every run writes into its output
-folder the resolved ``config.yaml`` first, then ``trajectory.txt`` frame by frame, and
+folder the resolved ``config.yaml`` first (and ``groundtruth.txt``, the dataset's ground
+truth at the run's frames, when it has one), then ``trajectory.txt`` frame by frame, and
 at the end ``keyframes.txt``, ``points.ply`` and ``summary.json`` (with the metrics
 against ground truth when the dataset has it). An interrupted or failed run closes its
 sinks with that status, so what was computed stays on disk.
@@ -18,11 +19,19 @@ import numpy as np
 
 from flownorm_vo.config import Config, dump_config
 from flownorm_vo.errors import ConfigError, FlownormError, InputError
+from flownorm_vo.interrupt import (
+    caused_by_interrupt,
+    checkpoint,
+    deferred_interrupts,
+    sigint_test_point,
+)
 
 if TYPE_CHECKING:
     from flownorm_vo.flow.oracle import SequenceOracleFlow
 
 log = logging.getLogger(__name__)
+
+GROUND_TRUTH_FILE = "groundtruth.txt"  # the dataset's GT at the run's frames
 
 
 def make_flow_source(cfg: Config) -> Any:
@@ -57,8 +66,6 @@ def run_sequence(
     from flownorm_vo.system import System
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out / "config.yaml")
     d = cfg.dataset
     ds = open_dataset(path, DatasetOptions(start=d.start, end=d.end, skip=d.skip,
                                            max_frames=d.max_frames, photometric=d.photometric,
@@ -76,6 +83,13 @@ def run_sequence(
                 raise ConfigError(f"method {cfg.method} needs a flow source (flow.source=none)")
         else:
             flow_source = make_flow_source(cfg)
+    # the output folder is made only once the dataset and the flow source are known good
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out / "config.yaml")
+    if ds.ground_truth is not None:  # so that `eval RUN` needs no --gt
+        from flownorm_vo.trajectory import write_tum
+
+        write_tum(out / GROUND_TRUTH_FILE, ds.ground_truth)
     files = RunFolderSink(out, save_points=cfg.output.save_points)
     sinks = [files, ProgressSink(total=len(ds), enabled=progress), *(extra_sinks or [])]
     group = SinkGroup(sinks)
@@ -91,13 +105,16 @@ def run_sequence(
     status, error = "finished", None
     done = 0  # selected frames fully processed; ds.indices[done] is the one in hand
     try:
-        for rec in ds:
-            flow = None
-            host = system.flow_host_index
-            if oracle is not None and host is not None:
-                flow = oracle.flow(host, rec.index)
-            system.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms, flow=flow)
-            done += 1
+        with deferred_interrupts():
+            for rec in ds:
+                checkpoint()
+                sigint_test_point("frame")
+                flow = None
+                host = system.flow_host_index
+                if oracle is not None and host is not None:
+                    flow = oracle.flow(host, rec.index)
+                system.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms, flow=flow)
+                done += 1
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted by the user"
         raise
@@ -105,6 +122,9 @@ def run_sequence(
         status, error = "failed", str(exc)
         raise
     except Exception as exc:
+        if caused_by_interrupt(exc):
+            status, error = "interrupted", "interrupted by the user"
+            raise KeyboardInterrupt from None
         status, error = "failed", f"{type(exc).__name__}: {exc}"
         raise
     finally:

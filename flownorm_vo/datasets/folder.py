@@ -39,6 +39,7 @@ from flownorm_vo.datasets.base import (
 )
 from flownorm_vo.errors import InputError
 from flownorm_vo.geometry.camera import CameraCalibration, make_model
+from flownorm_vo.yaml_io import yaml_load
 
 CALIBRATION_FILE = "calibration.yaml"
 REQUIRED_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
@@ -61,7 +62,7 @@ def _load_yaml(path: Path) -> tuple[dict[str, Any], dict[str, int]]:
     if node is None or not isinstance(node, yaml.MappingNode):
         raise InputError(path, "expected a mapping of calibration keys")
     lines = {str(k.value): k.start_mark.line + 1 for k, _ in node.value}
-    data = yaml.safe_load(text)
+    data = yaml_load(text)
     return data, lines
 
 

@@ -154,6 +154,7 @@ class RunFolderSink(Sink):
         s["timing_ms_per_frame"] = {
             k: self._timing_sums[k] / self._timing_counts[k] for k in self._timing_sums
         }
+        s["timing_frames"] = dict(self._timing_counts)  # frames each stage ran on
         self._write_summary()
 
     def _write_summary(self) -> None:

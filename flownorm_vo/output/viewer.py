@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import collections
 import logging
+import os
+import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,6 +69,15 @@ def parse_viewer_spec(spec: str) -> tuple[str, str | None]:
     if mode not in MODES:
         raise ConfigError(f"viewer: unknown mode {mode!r} (expected one of {', '.join(MODES)})")
     return mode, (target if sep and target else None)
+
+
+def has_display() -> bool:
+    """Whether a native viewer window can open: always on macOS/Windows, on other systems
+    only with an X11 or Wayland display (else rerun's spawn fails after ~10 s of gRPC
+    retries)."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 @dataclass
@@ -144,10 +155,14 @@ class RerunSink(Sink):
         web_port: int | None = None,
         open_browser: bool = False,
     ) -> None:
-        import rerun as rr
-
         if mode not in MODES:
             raise ConfigError(f"viewer: unknown mode {mode!r} (expected one of {', '.join(MODES)})")
+        if mode == "spawn" and not has_display():
+            raise ConfigError("viewer: --rerun spawn needs a display (DISPLAY and "
+                              "WAYLAND_DISPLAY are unset); use --rerun save:FILE.rrd or "
+                              "--rerun serve and open it elsewhere")
+        import rerun as rr
+
         self.mode = mode
         self.stats = ViewerStats()
         self.url: str | None = None

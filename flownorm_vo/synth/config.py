@@ -15,6 +15,7 @@ from pathlib import Path
 import yaml
 
 from flownorm_vo.errors import ConfigError
+from flownorm_vo.yaml_io import yaml_load
 
 PRESET_DIRS: tuple[Path, ...] = (
     Path(__file__).resolve().parents[2] / "configs" / "synth",  # source checkout
@@ -223,7 +224,7 @@ def load_preset(name_or_path: str | Path) -> SynthConfig:
                 f"{', '.join(available_presets()) or 'none'})")
         p = found[0]
     try:
-        data = yaml.safe_load(p.read_text()) or {}
+        data = yaml_load(p.read_text()) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"{p}: invalid YAML: {exc}") from exc
     if not isinstance(data, dict):
