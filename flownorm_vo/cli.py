@@ -66,8 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_viewer_arg(p)
     _add_config_args(p)
 
-    p = sub.add_parser("run", help="run the VO on a dataset folder")
-    p.add_argument("path", help="TUM-MonoVO, ICL-NUIM or image folder (with calibration.yaml)")
+    p = sub.add_parser("run", help="run the VO on a dataset folder, a video or a camera")
+    p.add_argument("path", nargs="?", help="TUM-MonoVO, ICL-NUIM, EuRoC (SEQ or SEQ/mav0), "
+                   "KITTI (sequences/NN) or image folder (with calibration.yaml), or a video "
+                   "file (with --calib)")
+    p.add_argument("--calib", metavar="FILE", help="camera.txt or calibration.yaml of a video "
+                   "or camera")
+    p.add_argument("--camera", type=int, metavar="N", help="live OpenCV camera N (with --calib)")
     p.add_argument("--out", default=None, help=f"output folder (default: output.out_dir, "
                    f"{RUN_DEFAULTS['out']})")
     p.add_argument("--method", choices=("dso", "flowinit", "flownorm"),
@@ -95,7 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
 
     p = sub.add_parser("info", help="validate a dataset folder and print what it holds")
-    p.add_argument("path", help="dataset folder (TUM-MonoVO, ICL-NUIM or image folder)")
+    p.add_argument("path", help="dataset folder (TUM-MonoVO, ICL-NUIM, EuRoC, KITTI or image "
+                   "folder) or a video file")
+    p.add_argument("--calib", metavar="FILE", help="camera.txt or calibration.yaml of a video")
 
     p = sub.add_parser("eval", help="score a trajectory against ground truth")
     p.add_argument("trajectory", help="estimated trajectory (TUM format) or a run folder")

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from flownorm_vo.config import Config, config_reference, load_config, to_dict
-from flownorm_vo.errors import InputError
+from flownorm_vo.errors import ConfigError, InputError
 
 
 def _load(args: argparse.Namespace) -> Config:
@@ -32,9 +32,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Run the VO on a dataset folder and print where the results are."""
     from flownorm_vo.run import run_sequence
 
+    if (args.path is None) == (args.camera is None):
+        raise ConfigError("run needs either a dataset path / video or --camera N")
     cfg = _load(args)
     summary = run_sequence(args.path, cfg, cfg.output.out_dir, progress=not args.no_progress,
-                           extra_sinks=_viewer_sinks(args))
+                           extra_sinks=_viewer_sinks(args), calib=args.calib,
+                           camera=args.camera)
     _print_summary(summary, cfg.output.out_dir)
     return 0
 
@@ -131,7 +134,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     """Validate a dataset folder and print every problem found at once."""
     from flownorm_vo.datasets import inspect_dataset
 
-    report = inspect_dataset(args.path)
+    report = inspect_dataset(args.path, calib=getattr(args, "calib", None))
     print(report.format())
     return 0 if report.ok else 2
 

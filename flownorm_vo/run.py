@@ -52,13 +52,17 @@ def make_flow_source(cfg: Config) -> Any:
 
 
 def run_sequence(
-    path: str | Path,
+    path: str | Path | None,
     cfg: Config,
     out_dir: str | Path,
     progress: bool = True,
     extra_sinks: list[Any] | None = None,
+    calib: str | Path | None = None,
+    camera: int | None = None,
+    capture: Any = None,
 ) -> dict[str, Any]:
-    """Run the configured VO over a dataset; returns the final summary dict."""
+    """Run the configured VO over a dataset, a video (``calib``) or a live camera (``camera``
+    with ``calib``; ``capture`` replaces the OpenCV device, for tests); returns the summary."""
     from flownorm_vo.datasets import DatasetOptions, open_dataset
     from flownorm_vo.output.base import SinkGroup
     from flownorm_vo.output.files import RunFolderSink
@@ -67,9 +71,18 @@ def run_sequence(
 
     out = Path(out_dir)
     d = cfg.dataset
-    ds = open_dataset(path, DatasetOptions(start=d.start, end=d.end, skip=d.skip,
-                                           max_frames=d.max_frames, photometric=d.photometric,
-                                           prefetch=d.prefetch))
+    options = DatasetOptions(start=d.start, end=d.end, skip=d.skip, max_frames=d.max_frames,
+                             photometric=d.photometric, prefetch=d.prefetch)
+    if camera is not None:
+        from flownorm_vo.datasets.video import open_camera
+
+        ds: Any = open_camera(camera, calib, options, capture)
+        path = f"camera {camera}"
+    else:
+        if path is None:
+            raise ConfigError("run needs a dataset path, a video or --camera N")
+        ds = open_dataset(path, options, calib=calib)
+    n_total = len(ds) if hasattr(ds, "__len__") else None  # a live camera has no length
     oracle = None
     flow_source = None
     if cfg.method != "dso" or cfg.initializer.method == "flow":
@@ -77,7 +90,7 @@ def run_sequence(
             gt = ds.ground_truth
             if gt is None:
                 raise ConfigError("flow.source=oracle needs a dataset with ground truth")
-            oracle = _make_oracle(Path(path), ds, cfg)
+            oracle = _make_oracle(Path(str(path)), ds, cfg)
         elif cfg.flow.source == "none":
             if cfg.method != "dso":
                 raise ConfigError(f"method {cfg.method} needs a flow source (flow.source=none)")
@@ -91,13 +104,13 @@ def run_sequence(
 
         write_tum(out / GROUND_TRUTH_FILE, ds.ground_truth)
     files = RunFolderSink(out, save_points=cfg.output.save_points)
-    sinks = [files, ProgressSink(total=len(ds), enabled=progress), *(extra_sinks or [])]
+    sinks = [files, ProgressSink(total=n_total, enabled=progress), *(extra_sinks or [])]
     group = SinkGroup(sinks)
     system = System(cfg, ds.K, ds.width, ds.height, flow_source=flow_source, sinks=group,
                     external_flow=oracle is not None)
     system.visuals = any(type(sk).__name__ == "RerunSink" for sk in sinks)
     group.on_start({
-        "dataset": str(path), "layout": ds.layout, "frames_total": len(ds),
+        "dataset": str(path), "layout": ds.layout, "frames_total": n_total,
         "width": ds.width, "height": ds.height, "K": np.asarray(ds.K).tolist(),
         "method": cfg.method, "flow_source": cfg.flow.source,
         "ground_truth": ds.ground_truth,
@@ -128,7 +141,7 @@ def run_sequence(
         status, error = "failed", f"{type(exc).__name__}: {exc}"
         raise
     finally:
-        if status != "finished" and done < len(ds):
+        if status != "finished" and done < len(ds.indices):
             # where the run stopped: full-sequence index of the frame being loaded/processed
             files.summary["stopped_at_frame"] = int(ds.indices[done])
         counters = system.finish(status, error)

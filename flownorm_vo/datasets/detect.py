@@ -8,26 +8,37 @@ from pathlib import Path
 import numpy as np
 
 from flownorm_vo.datasets.base import Dataset, DatasetOptions, Problems, SequenceSpec
+from flownorm_vo.datasets.euroc import euroc_root, read_euroc
 from flownorm_vo.datasets.folder import CALIBRATION_FILE, read_folder
 from flownorm_vo.datasets.icl_nuim import find_gt_file, read_icl_nuim
+from flownorm_vo.datasets.kitti import is_kitti, read_kitti
 from flownorm_vo.datasets.tum_mono import read_tum_mono
+from flownorm_vo.datasets.video import VIDEO_EXTENSIONS, is_video, read_video
 from flownorm_vo.errors import FlownormError, InputError
 from flownorm_vo.geometry.camera import Undistorter
 from flownorm_vo.photometric_calibration import PhotometricCalibration
 
-LAYOUTS = ("tum-mono", "icl-nuim", "folder")
+LAYOUTS = ("tum-mono", "icl-nuim", "folder", "euroc", "kitti", "video")
 MAX_IMAGE_PROBLEMS = 20  # listed one by one; the rest are counted
 
 
 def detect_layout(root: Path) -> str:
-    """Which layout ``root`` holds: calibration.yaml → folder; camera.txt / times.txt /
-    images[.zip] → tum-mono; rgb/ with associations.txt, rgb.txt or GT → icl-nuim."""
+    """Which layout ``root`` holds: a video file → video; calibration.yaml → folder;
+    mav0/cam0 → euroc; image_0/ + calib.txt → kitti; camera.txt / times.txt / images[.zip]
+    → tum-mono; rgb/ with associations.txt, rgb.txt or GT → icl-nuim."""
     if not root.exists():
-        raise InputError(root, "dataset folder not found")
+        raise InputError(root, "dataset folder or video not found")
+    if is_video(root):
+        return "video"
     if not root.is_dir():
-        raise InputError(root, "not a folder")
+        raise InputError(root, "not a folder nor a video file (" + ", ".join(VIDEO_EXTENSIONS)
+                         + ")")
     if (root / CALIBRATION_FILE).is_file():
         return "folder"
+    if euroc_root(root) is not None:
+        return "euroc"
+    if is_kitti(root):
+        return "kitti"
     if any((root / n).exists() for n in ("camera.txt", "times.txt", "images", "images.zip")):
         return "tum-mono"
     if (root / "rgb").is_dir() and (
@@ -36,24 +47,33 @@ def detect_layout(root: Path) -> str:
     ):
         return "icl-nuim"
     raise InputError(root, "unrecognised dataset layout: expected camera.txt + images/ "
-                     "(TUM-MonoVO), rgb/ + associations.txt (ICL-NUIM) or calibration.yaml "
-                     "(plain folder)")
+                     "(TUM-MonoVO), rgb/ + associations.txt (ICL-NUIM), mav0/cam0/ (EuRoC), "
+                     "image_0/ + calib.txt (KITTI), calibration.yaml (plain folder) or a "
+                     "video file with --calib")
 
 
-def _read_spec(root: Path, problems: Problems) -> SequenceSpec:
+def _read_spec(root: Path, problems: Problems, calib: str | Path | None = None) -> SequenceSpec:
     layout = detect_layout(root)
-    reader = {"tum-mono": read_tum_mono, "icl-nuim": read_icl_nuim, "folder": read_folder}[layout]
+    if layout == "video":
+        return read_video(root, calib, problems)
+    if calib is not None:
+        raise InputError(calib, f"--calib is for videos and cameras; {root} ({layout}) has its "
+                         "own calibration")
+    reader = {"tum-mono": read_tum_mono, "icl-nuim": read_icl_nuim, "folder": read_folder,
+              "euroc": read_euroc, "kitti": read_kitti}[layout]
     return reader(root, problems)
 
 
-def open_dataset(path: str | Path, options: DatasetOptions | None = None) -> Dataset:
+def open_dataset(path: str | Path, options: DatasetOptions | None = None,
+                 calib: str | Path | None = None) -> Dataset:
     """Open the sequence at ``path`` (layout auto-detected) with frame selection ``options``.
 
     Raises InputError (first problem found, naming file and line) or ConfigError (options).
     Frame images are decoded lazily: a corrupt image raises when that frame is read.
+    ``calib``: the calibration file of a video (camera.txt or calibration.yaml).
     """
     root = Path(path)
-    spec = _read_spec(root, Problems(collect=False))
+    spec = _read_spec(root, Problems(collect=False), calib)
     ds = Dataset(spec, options)
     # check the first frame now so that a size mismatch fails before any processing
     ds.load(0)
@@ -120,7 +140,8 @@ class DatasetReport:
         return "\n".join(out)
 
 
-def inspect_dataset(path: str | Path, check_images: bool = True) -> DatasetReport:
+def inspect_dataset(path: str | Path, check_images: bool = True,
+                    calib: str | Path | None = None) -> DatasetReport:
     """Check a sequence and collect every problem instead of stopping at the first.
 
     ``check_images``: decode every image (size, corruption); False checks only the first.
@@ -129,7 +150,7 @@ def inspect_dataset(path: str | Path, check_images: bool = True) -> DatasetRepor
     report = DatasetReport(path=str(root))
     problems = Problems(collect=True)
     try:
-        spec = _read_spec(root, problems)
+        spec = _read_spec(root, problems, calib)
     except InputError as err:
         report.problems.append(str(err))
         return report
