@@ -35,6 +35,9 @@ def _add_viewer_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+# commands that run numba kernels: a cold cache prints the compile notice
+COMPILING_COMMANDS = ("run", "demo", "synth", "experiment", "flow", "train-flow")
+
 # Shown by ``run --help``; tests/test_cli.py checks them against the Config defaults.
 RUN_DEFAULTS = {"method": "flownorm", "flow": "dis", "out": "runs/latest"}
 
@@ -156,10 +159,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    from flownorm_vo.jit_cache import CompileNotice, configure_cache_dir, reduce_compile_costs
+
+    configure_cache_dir()  # a per-user numba cache when the package folder is read-only
+    if args.command in COMPILING_COMMANDS:
+        reduce_compile_costs()  # before any kernel compiles
     from flownorm_vo import commands  # heavy imports start here, after --help
     from flownorm_vo.errors import FlownormError
 
     handler = getattr(commands, "cmd_" + args.command.replace("-", "_"))
+    notice = CompileNotice().install() if args.command in COMPILING_COMMANDS else None
     try:
         return int(handler(args) or 0)
     except FlownormError as exc:
@@ -183,6 +192,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
+    finally:
+        if notice is not None:
+            notice.close()
 
 
 if __name__ == "__main__":

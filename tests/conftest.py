@@ -6,6 +6,10 @@ from pathlib import Path
 
 import pytest
 
+from flownorm_vo.jit_cache import reduce_compile_costs
+
+reduce_compile_costs()  # as the CLI does: a cold test run compiles ~10 s less per process
+
 
 def render_small_sequence(out: Path, seed: int = 2, frames: int = 90) -> Path:
     """A 320×240 hand-held sequence of the demo preset with depth maps (≈1.5 s)."""

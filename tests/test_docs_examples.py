@@ -38,6 +38,7 @@ NOT_RUN = {
     "/work/flow_runs/": "needs a training run's checkpoint",
     "RUN/best.pt": "needs a training run's checkpoint",
     "python -m flownorm_vo.evaluation.pairs": "superseded by `flownorm-vo experiment`",
+    "--camera ": "needs a camera device (tests/test_readers.py runs a fake one)",
 }
 SLOW = ("flownorm-vo experiment", "flownorm-vo report", "python scripts/", "python -m",
         "--frames 120")
@@ -151,7 +152,17 @@ def doc_inputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     assert res.returncode == 0, res.stderr
     cfg = base / "my.yaml"
     cfg.write_text("dataset:\n  skip: 2\n")
-    return {"seq": seq, "run": run, "config": cfg, "scratch": base / "scratch"}
+    import cv2
+
+    video = base / "clip.avi"  # the sequence as a video, for the video examples
+    frames = [cv2.imread(str(f)) for f in sorted((seq / "images").glob("*.png"))]
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0,
+                             (frames[0].shape[1], frames[0].shape[0]))
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    return {"seq": seq, "run": run, "config": cfg, "scratch": base / "scratch",
+            "video": video}
 
 
 def _substitute(text: str, inp: dict[str, Path], tiny: bool) -> list[str]:
@@ -165,6 +176,9 @@ def _substitute(text: str, inp: dict[str, Path], tiny: bool) -> list[str]:
         "F": str(inp["config"]), "NAME": "tiny", "M": "dso", "K": "2", "S": "0",
         "N": "12", "metrics.json": str(scratch / "metrics.json"),
         "k=v": "dataset.skip=2", "key=value": "dataset.skip=2",
+        "data/MH_01_easy": seq, "data/kitti/dataset/sequences/07": seq,
+        "phone.mp4": str(inp["video"]), "calibration.yaml": f"{seq}/camera.txt",
+        "data/room": str(scratch / "room"),
         "SPEC": str(ROOT / "configs/experiments/pairs_quick.yaml"),
     }
     args = shlex.split(_expand(text))

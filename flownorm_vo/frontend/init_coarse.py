@@ -38,7 +38,13 @@ from scipy.spatial import cKDTree
 from flownorm_vo.frontend.pattern import PATTERN
 from flownorm_vo.geometry.lie import se3_exp
 from flownorm_vo.kernels.image import bilinear3, sample_bilinear3
-from flownorm_vo.kernels.photometric import camera_pieces, huber_energy, huber_weight, pose_jacobian
+from flownorm_vo.kernels.photometric import (
+    camera_pieces,
+    huber_energy,
+    huber_weight,
+    pose_jacobian,
+    solve_spd,
+)
 
 #: (8, 2) float64 pattern offsets (DSO ``staticPattern[8]``).
 PATTERN_F = np.ascontiguousarray(PATTERN, dtype=np.float64)
@@ -287,7 +293,10 @@ def solve_reduced(
     m = 8 if optimize_affine else 6
     inc = np.zeros(8)
     sub = np.ascontiguousarray(A[:m, :m])
-    x = np.linalg.solve(sub + 1e-12 * np.eye(m), np.ascontiguousarray(rhs[:m]))
+    # solve_spd, not np.linalg.solve: the same result, and numba's linalg wrapper (LAPACK
+    # glue and its error formatting) costs ~13 s of a cold compile; a singular system gives
+    # non-finite entries and so the zero step below (np.linalg.solve raised instead)
+    x = solve_spd(sub + 1e-12 * np.eye(m), np.ascontiguousarray(rhs[:m]))
     ok = True
     for p in range(m):
         if not math.isfinite(x[p]):
