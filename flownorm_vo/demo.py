@@ -19,9 +19,11 @@ def run_demo(
 ) -> dict[str, Any]:
     """Render ``preset`` into ``out/sequence`` (reused when already there), run into
     ``out/run`` and return the headline numbers."""
+    from flownorm_vo.backend.warmup import start_backend_warmup
     from flownorm_vo.run import run_sequence
     from flownorm_vo.synth import load_preset, render_sequence
 
+    start_backend_warmup(cfg)  # cold cache: BA kernels compile while the demo renders
     seq = out / "sequence"
     marker = seq / "info.json"
     if not marker.is_file():

@@ -63,12 +63,14 @@ def run_sequence(
 ) -> dict[str, Any]:
     """Run the configured VO over a dataset, a video (``calib``) or a live camera (``camera``
     with ``calib``; ``capture`` replaces the OpenCV device, for tests); returns the summary."""
+    from flownorm_vo.backend.warmup import start_backend_warmup
     from flownorm_vo.datasets import DatasetOptions, open_dataset
     from flownorm_vo.output.base import SinkGroup
     from flownorm_vo.output.files import RunFolderSink
     from flownorm_vo.output.progress import ProgressSink
     from flownorm_vo.system import System
 
+    start_backend_warmup(cfg)  # cold numba cache: the BA kernels compile on the other core
     out = Path(out_dir)
     d = cfg.dataset
     options = DatasetOptions(start=d.start, end=d.end, skip=d.skip, max_frames=d.max_frames,

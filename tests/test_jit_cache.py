@@ -94,3 +94,32 @@ def test_non_editable_install_keeps_its_cache(tmp_path: Path) -> None:
         assert h.returncode == 0, h.stderr[-2000:]
     assert hits[0].stdout.strip() == "0" and hits[1].stdout.strip() == "1"
     assert list((site / "flownorm_vo" / "kernels" / "__pycache__").glob("image.*.nbi"))
+
+
+@pytest.mark.slow
+def test_backend_warmup_fills_an_empty_cache(tmp_path: Path) -> None:
+    """The helper a cold first run starts compiles the BA kernels into the cache."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    probe = ("from flownorm_vo.backend.warmup import backend_cache_is_cold; "
+             "print(backend_cache_is_cold())")
+    before = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                            env=env, timeout=120)
+    assert before.stdout.strip() == "True", before.stderr
+    res = subprocess.run([sys.executable, "-m", "flownorm_vo.backend.warmup"],
+                         capture_output=True, text=True, env=env, timeout=900)
+    assert res.returncode == 0, res.stderr[-2000:]
+    after = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                           env=env, timeout=120)
+    assert after.stdout.strip() == "False", after.stderr
+
+
+def test_no_warmup_with_a_warm_cache_or_when_disabled(monkeypatch: pytest.MonkeyPatch) -> None:
+    from flownorm_vo.backend import warmup
+    from flownorm_vo.config import Config
+
+    monkeypatch.setattr(warmup, "backend_cache_is_cold", lambda: False)
+    assert not warmup.start_backend_warmup(Config())
+    monkeypatch.setattr(warmup, "backend_cache_is_cold", lambda: True)
+    monkeypatch.setenv("FLOWNORM_VO_NO_WARMUP", "1")
+    assert not warmup.start_backend_warmup(Config())
+    warmup.wait_for_backend_warmup()  # nothing started: returns at once

@@ -297,6 +297,9 @@ class WindowBA:
     """
 
     def __init__(self, cfg: Any, K: np.ndarray) -> None:
+        from flownorm_vo.backend.warmup import wait_for_backend_warmup
+
+        wait_for_backend_warmup()  # a first run: the helper compiles our kernels meanwhile
         self.settings = BASettings.from_config(cfg)
         self.K = np.asarray(K, np.float64)
         self.energy_th: dict[int, float] = {}
