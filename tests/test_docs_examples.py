@@ -170,7 +170,7 @@ def _substitute(text: str, inp: dict[str, Path], tiny: bool) -> list[str]:
     seq, run = str(inp["seq"]), str(inp["run"])
     words = {
         "PATH": seq, "SEQ": seq, "data/sequence_30": seq, "data/living_room_traj2_frei_png": seq,
-        "my_recording": seq, "RUN_DIR_OR_TRAJECTORY": run, "RUN_OR_TRAJ": run,
+        "my_recording": seq, "RUN_DIR_OR_TRAJECTORY": run, "RUN_OR_TRAJ": run, "RUN_DIR": run,
         "runs/mine": run, "GROUNDTRUTH": f"{run}/groundtruth.txt", "GT": f"{run}/groundtruth.txt",
         "my_recording/groundtruth.txt": f"{run}/groundtruth.txt", "my.yaml": str(inp["config"]),
         "F": str(inp["config"]), "NAME": "tiny", "M": "dso", "K": "2", "S": "0",

@@ -105,7 +105,7 @@ def test_backend_warmup_fills_an_empty_cache(tmp_path: Path) -> None:
     before = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                             env=env, timeout=120)
     assert before.stdout.strip() == "True", before.stderr
-    res = subprocess.run([sys.executable, "-m", "flownorm_vo.backend.warmup"],
+    res = subprocess.run([sys.executable, "-m", "flownorm_vo.backend.warmup_job"],
                          capture_output=True, text=True, env=env, timeout=900)
     assert res.returncode == 0, res.stderr[-2000:]
     after = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
