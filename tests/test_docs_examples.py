@@ -236,5 +236,13 @@ def test_documented_command_runs(cmd: DocCommand, doc_inputs: dict[str, Path]) -
         assert res.returncode == 2 and "needs a display" in res.stderr, res.stderr[-2000:]
         i = argv.index("spawn")
         argv = argv[:i - 1] + argv[i + 1:]  # and the rest of the command without the viewer
+    if "report" in argv[:4]:  # a report needs results: make them with the quick spec
+        target = Path(argv[argv.index("report") + 1])
+        folder = target.parent if target.suffix else target
+        if not folder.exists():
+            made = _run([sys.executable, "-m", "flownorm_vo.cli", "experiment",
+                         str(ROOT / "configs/experiments/pairs_quick.yaml"), "--out",
+                         str(folder)], cwd)
+            assert made.returncode == 0, made.stderr[-3000:]
     res = _run(argv, cwd)
     assert res.returncode == 0, f"{cmd}\n{' '.join(argv)}\n{res.stderr[-3000:]}"

@@ -27,7 +27,7 @@ def detect_layout(root: Path) -> str:
     mav0/cam0 → euroc; image_0/ + calib.txt → kitti; camera.txt / times.txt / images[.zip]
     → tum-mono; rgb/ with associations.txt, rgb.txt or GT → icl-nuim."""
     if not root.exists():
-        raise InputError(root, "dataset folder or video not found")
+        raise InputError(root, "dataset folder not found (nor a video file)")
     if is_video(root):
         return "video"
     if not root.is_dir():
