@@ -1,7 +1,8 @@
 """Run the VO on a dataset folder: the frame loop, its sinks, and the final scoring.
 
 Used by ``flownorm-vo run`` and ``flownorm-vo demo``. Every run writes into its output
-folder the resolved ``config.yaml`` first, then ``trajectory.txt`` frame by frame, and
+folder the resolved ``config.yaml`` first (and ``groundtruth.txt``, the dataset's ground
+truth at the run's frames, when it has one), then ``trajectory.txt`` frame by frame, and
 at the end ``keyframes.txt``, ``points.ply`` and ``summary.json`` (with the metrics
 against ground truth when the dataset has it). An interrupted or failed run closes its
 sinks with that status, so what was computed stays on disk.
@@ -24,12 +25,20 @@ from flownorm_vo.config import Config, dump_config
 from flownorm_vo.degrade import LoadShedder
 from flownorm_vo.degrade import apply as apply_shed
 from flownorm_vo.errors import ConfigError, FlownormError, InputError
+from flownorm_vo.interrupt import (
+    caused_by_interrupt,
+    checkpoint,
+    deferred_interrupts,
+    sigint_test_point,
+)
 from flownorm_vo.pacing import PacedFrames
 
 if TYPE_CHECKING:
     from flownorm_vo.flow.oracle import SequenceOracleFlow
 
 log = logging.getLogger(__name__)
+
+GROUND_TRUTH_FILE = "groundtruth.txt"  # the dataset's GT at the run's frames
 
 
 def make_flow_source(cfg: Config) -> Any:
@@ -76,6 +85,8 @@ class Playback:
         if paced.paced and self.cfg.warm_up_frames > 0 and self.oracle is None:
             paced.source = self._warm_up(paced.source, self.cfg.warm_up_frames, paced.live)
         for item in paced:
+            checkpoint()
+            sigint_test_point("frame")
             rec = item.frame
             self.done += item.dropped_before
             if shedder is not None:
@@ -147,27 +158,40 @@ class _LiveRest:
 
 
 def run_sequence(
-    path: str | Path,
+    path: str | Path | None,
     cfg: Config,
     out_dir: str | Path,
     progress: bool = True,
     extra_sinks: list[Any] | None = None,
+    calib: str | Path | None = None,
+    camera: int | None = None,
+    capture: Any = None,
 ) -> dict[str, Any]:
-    """Run the configured VO over a dataset; returns the final summary dict."""
+    """Run the configured VO over a dataset, a video (``calib``) or a live camera (``camera``
+    with ``calib``; ``capture`` replaces the OpenCV device, for tests); returns the summary."""
     from flownorm_vo.backend.mapper import scale_drift_summary
+    from flownorm_vo.backend.warmup import start_backend_warmup
     from flownorm_vo.datasets import DatasetOptions, open_dataset
     from flownorm_vo.output.base import SinkGroup
     from flownorm_vo.output.files import RunFolderSink
     from flownorm_vo.output.progress import ProgressSink
     from flownorm_vo.system import System
 
+    start_backend_warmup(cfg)  # cold numba cache: the BA kernels compile on the other core
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out / "config.yaml")
     d = cfg.dataset
-    ds = open_dataset(path, DatasetOptions(start=d.start, end=d.end, skip=d.skip,
-                                           max_frames=d.max_frames, photometric=d.photometric,
-                                           prefetch=d.prefetch))
+    options = DatasetOptions(start=d.start, end=d.end, skip=d.skip, max_frames=d.max_frames,
+                             photometric=d.photometric, prefetch=d.prefetch)
+    if camera is not None:
+        from flownorm_vo.datasets.video import open_camera
+
+        ds: Any = open_camera(camera, calib, options, capture)
+        path = f"camera {camera}"
+    else:
+        if path is None:
+            raise ConfigError("run needs a dataset path, a video or --camera N")
+        ds = open_dataset(path, options, calib=calib)
+    n_total = len(ds) if hasattr(ds, "__len__") else None  # a live camera has no length
     oracle = None
     flow_source = None
     if cfg.method != "dso" or cfg.initializer.method == "flow":
@@ -175,21 +199,28 @@ def run_sequence(
             gt = ds.ground_truth
             if gt is None:
                 raise ConfigError("flow.source=oracle needs a dataset with ground truth")
-            oracle = _make_oracle(Path(path), ds, cfg)
+            oracle = _make_oracle(Path(str(path)), ds, cfg)
         elif cfg.flow.source == "none":
             if cfg.method != "dso":
                 raise ConfigError(f"method {cfg.method} needs a flow source (flow.source=none)")
         else:
             flow_source = make_flow_source(cfg)
+    # the output folder is made only once the dataset and the flow source are known good
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out / "config.yaml")
+    if ds.ground_truth is not None:  # so that `eval RUN` needs no --gt
+        from flownorm_vo.trajectory import write_tum
+
+        write_tum(out / GROUND_TRUTH_FILE, ds.ground_truth)
     files = RunFolderSink(out, save_points=cfg.output.save_points)
-    sinks = [files, ProgressSink(total=len(ds), enabled=progress), *(extra_sinks or [])]
+    sinks = [files, ProgressSink(total=n_total, enabled=progress), *(extra_sinks or [])]
     group = SinkGroup(sinks)
     system = System(cfg, ds.K, ds.width, ds.height, flow_source=flow_source, sinks=group,
                     external_flow=oracle is not None)
     system.visuals = any(type(sk).__name__ == "RerunSink" for sk in sinks)
     system.mapper.photometric_linear = ds.photometric_mode != "none"
     group.on_start({
-        "dataset": str(path), "layout": ds.layout, "frames_total": len(ds),
+        "dataset": str(path), "layout": ds.layout, "frames_total": n_total,
         "width": ds.width, "height": ds.height, "K": np.asarray(ds.K).tolist(),
         "method": cfg.method, "flow_source": cfg.flow.source,
         "ground_truth": ds.ground_truth,
@@ -197,7 +228,8 @@ def run_sequence(
     status, error = "finished", None
     playback = Playback(system, cfg.system, ds, oracle)
     try:
-        playback.run()
+        with deferred_interrupts():
+            playback.run()
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted by the user"
         raise
@@ -205,12 +237,15 @@ def run_sequence(
         status, error = "failed", str(exc)
         raise
     except Exception as exc:
+        if caused_by_interrupt(exc):
+            status, error = "interrupted", "interrupted by the user"
+            raise KeyboardInterrupt from None
         status, error = "failed", f"{type(exc).__name__}: {exc}"
         raise
     finally:
         playback.close()
         done = playback.done
-        if status != "finished" and done < len(ds):
+        if status != "finished" and done < len(ds.indices):
             # where the run stopped: full-sequence index of the frame being loaded/processed
             files.summary["stopped_at_frame"] = int(ds.indices[done])
         files.summary.update(playback.report())

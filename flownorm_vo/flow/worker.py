@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from flownorm_vo.flow.base import FlowField
+from flownorm_vo.interrupt import sigint_test_point
 
 log = logging.getLogger(__name__)
 
@@ -223,6 +224,7 @@ class FlowWorker:
                     self._remember(frame_id, _Unencoded(image))
                 continue
             try:
+                sigint_test_point("flow")
                 features = self._encode(image)
                 with self._lock:
                     self._remember(frame_id, features)
