@@ -178,12 +178,13 @@ class FlowConfig:
     )
     oracle_sigma: float = option(0.5, "σ of the ground-truth oracle flow", low=0.0)
     motion_prior: bool = option(
-        True, "DIS searches only the error of the constant-motion prediction: the target is "
-        "warped back by the flow the predicted pose and the keyframe's depths imply "
-        "(docs/flow.md)")
+        True, "the flow source (DIS or the network) searches only the error of the "
+        "constant-motion prediction: the target (the network: its features) is warped back "
+        "by the flow the predicted pose and the keyframe's depths imply (docs/flow.md)")
     shift_search: bool = option(
-        True, "DIS also starts from the global image shift (phase correlation) and keeps "
-        "the flow with the lower warp error: large rotations, first frames after an "
+        True, "the flow source also starts from the global image shift (phase correlation) "
+        "and from zero when its first flow's warp error is high, and keeps the flow with the "
+        "lowest warp error: large rotations, first frames after an "
         "initialisation (docs/flow.md)")
     prior_cell_px: int = option(16, "cell size of the prior's inverse-depth grid (level-0 px)",
                                 low=2)

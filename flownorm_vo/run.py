@@ -38,7 +38,8 @@ def make_flow_source(cfg: Config) -> Any:
 
         # looked up now (not at import) so a `flow.weights` key or a patched default applies
         weights = fc.weights or network_source.DEFAULT_WEIGHTS
-        return network_source.NetworkFlowSource(weights=weights, sigma=fc.sigma)
+        return network_source.NetworkFlowSource(weights=weights, sigma=fc.sigma,
+                                                shift_search=fc.shift_search)
     return None
 
 

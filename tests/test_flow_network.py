@@ -276,3 +276,97 @@ def test_train_main_checkpoints_and_resumes(tmp_path) -> None:
     assert main(None, [*common, "iterations=3"]) == 0
     ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
     assert ck["iteration"] == 3 and len(ck["history"]) == 1
+
+
+# ----------------------------------------------------------------------- motion prior path
+
+
+def _zero_head(model: FlowNet) -> FlowNet:
+    """The model with every flow predictor and flow upsampler zeroed: residual ≡ 0."""
+    with torch.no_grad():
+        for dec in model.decoders.values():
+            dec.predict.weight.zero_()
+            dec.predict.bias.zero_()
+        for up in model.upflow.values():
+            up.weight.zero_()
+            up.bias.zero_()
+    return model
+
+
+def _prior(w0: int = 640, h0: int = 480):
+    from flownorm_vo.flow.prior import MotionPrior
+    from flownorm_vo.geometry.lie import se3_exp
+
+    rng = np.random.default_rng(7)
+    K = np.array([[480.0, 0, 319.5], [0, 480.0, 239.5], [0, 0, 1]])
+    u, v = rng.uniform(0, w0 - 1, 800), rng.uniform(0, h0 - 1, 800)
+    T = se3_exp(np.array([0.05, -0.02, 0.03, 0.01, 0.02, -0.01]))
+    return MotionPrior(u, v, rng.uniform(0.2, 0.6, 800), T, K, (w0, h0))
+
+
+def test_compose_with_known_residual_gives_the_exact_flow() -> None:
+    from flownorm_vo.flow.network import compose
+
+    h, w = 24, 32
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    A = np.array([[0.05, -0.02], [0.03, 0.04]])
+    b = np.array([2.0, -1.5])
+    start = np.stack((A[0, 0] * xs + A[0, 1] * ys + b[0],
+                      A[1, 0] * xs + A[1, 1] * ys + b[1]))  # affine: bilinear is exact
+    r = np.array([1.25, -0.5])
+    expected = np.stack((r[0] + A[0, 0] * (xs + r[0]) + A[0, 1] * (ys + r[1]) + b[0],
+                         r[1] + A[1, 0] * (xs + r[0]) + A[1, 1] * (ys + r[1]) + b[1]))
+    res = torch.tensor(np.broadcast_to(r[:, None, None], (2, h, w)).copy(),
+                       dtype=torch.float32)[None]
+    got = compose(res, torch.tensor(start, dtype=torch.float32)[None], 1.0)[0].numpy()
+    inner = (slice(None), slice(1, h - 2), slice(1, w - 3))  # p + r inside the grid
+    np.testing.assert_allclose(got[inner], expected[inner], atol=1e-4)
+    # network units: the residual is scaled to grid px before sampling, not the sum
+    got20 = compose(res / 20, torch.tensor(start, dtype=torch.float32)[None] / 20, 20.0)
+    np.testing.assert_allclose(got20[0].numpy()[inner] * 20, expected[inner], atol=1e-3)
+
+
+def test_zero_residual_head_reproduces_the_prior_and_worker_reuses_the_keyframe() -> None:
+    from flownorm_vo.flow.worker import FlowWorker
+
+    torch.manual_seed(0)
+    src = NetworkFlowSource(model=_zero_head(FlowNet()), sigma=1.0, precision="fp32",
+                            shift_search=False)
+    rng = np.random.default_rng(8)
+    a, b = _textured(rng, 480, 640), _textured(rng, 480, 640)
+    prior = _prior()
+    expected = prior.on_grid(160, 120)
+    assert float(np.abs(expected).max()) > 5.0  # a prior that moves pixels
+    field = src.decode(src.encode(a), src.encode(b), prior)
+    np.testing.assert_allclose(field.flow, expected, atol=2e-3)
+    np.testing.assert_allclose(src.decode(src.encode(a), src.encode(b)).flow, 0.0, atol=1e-6)
+    # coarser levels start from the block-averaged prior
+    st = torch.from_numpy(expected.transpose(2, 0, 1).copy())[None] * (2.0 / FLOW_SCALE)
+    fa, fb = src.encode(a), src.encode(b)
+    with torch.inference_mode():
+        flows = src.model.decode(fa.levels, fb.levels, st)
+    torch.testing.assert_close(flows[0], torch.nn.functional.avg_pool2d(st, 8), atol=1e-4,
+                               rtol=1e-4)
+    with FlowWorker(src, budget_ms=30000.0) as worker:
+        worker.submit(0, a, None).result(timeout=60)
+        worker.promote(0)
+        got = [worker.wait(worker.submit(i, b, 0, prior)) for i in (1, 2)]
+    assert worker.encodes == 3 and worker.cache_hits == 2  # keyframe encoded once
+    np.testing.assert_allclose(got[1].flow, expected, atol=2e-3)
+
+
+def test_network_start_search_keeps_the_lower_warp_error() -> None:
+    """A prior that is far off (40 px) loses against zero flow on a pair that does not move."""
+    from flownorm_vo.flow.prior import MotionPrior
+
+    torch.manual_seed(0)
+    src = NetworkFlowSource(model=_zero_head(FlowNet()), sigma=1.0, precision="fp32")
+    rng = np.random.default_rng(9)
+    a = _textured(rng, 480, 640)
+    far = _prior()
+    far = MotionPrior(far.u, far.v, far.idepth, far.T_target_host.copy(), far.K, far.size)
+    far.T_target_host[0, 3] += 2.0  # a translation error that shifts the prior far away
+    fa = src.encode(a)
+    assert float(np.abs(far.on_grid(160, 120)).mean()) > 20.0
+    flow = src.decode(fa, fa, far).flow
+    assert float(np.abs(flow).max()) < 1e-3  # zero flow chosen: the image did not move

@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import math
 import threading
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -17,7 +18,8 @@ import numpy as np
 from flownorm_vo.flow.base import FlowField
 from flownorm_vo.flow.prior import MotionPrior
 
-__all__ = ["DIS_PRESETS", "MEASURED_SIGMA", "DisFlowSource", "to_uint8", "warp_error"]
+__all__ = ["DIS_PRESETS", "MEASURED_SIGMA", "DisFlowSource", "search_starts", "to_uint8",
+           "warp_error"]
 
 DIS_PRESETS: dict[str, int] = {
     "ultrafast": cv2.DISOpticalFlow_PRESET_ULTRAFAST,
@@ -145,21 +147,9 @@ class DisFlowSource:
         if not self.shift_search:
             return FlowField(flow=np.asarray(flow, dtype=np.float32), sigma=self.sigma,
                              source=f"{self.name}-{self.preset}")
-        err = warp_error(a, b, flow)
-        if err > self.search_above:
-            base = np.zeros((h, w, 2), np.float32) if start is None else start
-            (dx, dy), response = cv2.phaseCorrelate(
-                a.astype(np.float32), _warp(b, base).astype(np.float32), self._window(w, h))
-            if response >= self.min_response and math.hypot(dx, dy) >= 1.0:
-                other = self._flow_from(a, b, base + np.array([dx, dy], np.float32))
-                other_err = warp_error(a, b, other)
-                if other_err < err:
-                    flow, err = other, other_err
-        if err > self.search_above and start is not None and self.zero_fallback:
-            # the prior itself may be what is wrong (a bad prediction, small true motion)
-            other = self._flow_from(a, b, None)
-            if warp_error(a, b, other) < err:
-                flow = other
+        flow = search_starts(a, b, start, lambda st: self._flow_from(a, b, st), flow,
+                             self.search_above, self.min_response, self.zero_fallback,
+                             self._window(w, h))
         return FlowField(flow=np.asarray(flow, dtype=np.float32), sigma=self.sigma,
                          source=f"{self.name}-{self.preset}")
 
@@ -176,6 +166,40 @@ class DisFlowSource:
         with self._lock:
             r = self._dis.calc(a, _warp(b, start), None)
         return r + _warp(start, r)
+
+
+def search_starts(a: np.ndarray, b: np.ndarray, start: np.ndarray | None,
+                  flow_from: Callable[[np.ndarray | None], np.ndarray], flow: np.ndarray,
+                  search_above: float, min_response: float, zero_fallback: bool,
+                  window: np.ndarray) -> np.ndarray:
+    """The shift search and restart from zero of a flow source that refines a start flow.
+
+    a, b: host and target (Hw, Ww) uint8 on the flow grid; ``start``: the start flow
+    (the prior, (Hw, Ww, 2) float32 grid px) or None (zero); ``flow_from(start)``: the
+    source's flow from a start (None: from zero); ``flow``: its flow from ``start``,
+    already computed. When its :func:`warp_error` exceeds ``search_above``, the start
+    moved by the global shift phase correlation finds between a and b warped by it is
+    tried (peak response ≥ ``min_response``, shift ≥ 1 px), and, when that is still poor
+    and there was a start (``zero_fallback``), the flow from zero: the prediction itself
+    may be what is wrong. Returns the flow with the lowest warp error. Used by DIS and
+    the network (docs/flow.md, "Motion prior").
+    """
+    err = warp_error(a, b, flow)
+    if err > search_above:
+        h, w = a.shape
+        base = np.zeros((h, w, 2), np.float32) if start is None else start
+        (dx, dy), response = cv2.phaseCorrelate(
+            a.astype(np.float32), _warp(b, base).astype(np.float32), window)
+        if response >= min_response and math.hypot(dx, dy) >= 1.0:
+            other = flow_from(base + np.array([dx, dy], np.float32))
+            other_err = warp_error(a, b, other)
+            if other_err < err:
+                flow, err = other, other_err
+    if err > search_above and start is not None and zero_fallback:
+        other = flow_from(None)
+        if warp_error(a, b, other) < err:
+            flow = other
+    return flow
 
 
 @functools.lru_cache(maxsize=4)

@@ -10,8 +10,8 @@ at strides 16, 8, 4, 2, output at 1/2 resolution (120×160 for 240×320).
 
 Convention: flow from image 1 (keyframe) to image 2 (new frame), ``p2 = p1 + F(p1)``,
 (u, v) channel order. Network outputs are in PWC-Net units: pixels of the *network input*
-divided by :data:`FLOW_SCALE` (= 20) at every level; the decoder at stride ``s`` warps
-image-2 features by ``flow · 20 / s`` feature-grid pixels.
+divided by :data:`FLOW_SCALE` (= 20) at every level; the decoder at stride ``s`` (level l:
+s = 2^(l−1)) warps image-2 features by ``flow · 20 / s`` feature-grid pixels.
 
 Channel counts are ours (the paper gives none): chosen by measuring CPU time, see
 docs/flow_network.md. Everything here is configuration through :class:`NetworkConfig`,
@@ -33,9 +33,11 @@ __all__ = [
     "FLOW_SCALE",
     "FlowNet",
     "NetworkConfig",
+    "compose",
     "correlation",
     "correlation_kernel",
     "count_flops",
+    "sample_field",
     "warp",
 ]
 
@@ -53,6 +55,10 @@ class NetworkConfig:
     context_channels: widths of the dilated context net on level 2 (last entry must be 2);
         empty disables it. context_dilations: one dilation per context conv.
     radius: correlation radius (3 → 7×7 = 49 cost channels).
+    half_warp: warp image-2 features by half the upsampled flow, as the decoder did before
+        2026-12-17 (it took level l's stride for 2^l instead of 2^(l−1)); the weights
+        trained then carry no such key and load with it on (``load_network``), so they run
+        as trained. New layouts warp by the flow.
     """
 
     input_size: tuple[int, int] = (240, 320)
@@ -69,6 +75,7 @@ class NetworkConfig:
     context_channels: tuple[int, ...] = ()
     context_dilations: tuple[int, ...] = ()
     radius: int = 3
+    half_warp: bool = False
 
     def __post_init__(self) -> None:
         self.input_size = (int(self.input_size[0]), int(self.input_size[1]))
@@ -215,6 +222,33 @@ def correlation(f1: torch.Tensor, f2: torch.Tensor, radius: int) -> torch.Tensor
     return F.leaky_relu(out * (1.0 / c), 0.1)
 
 
+def _grid(feat: torch.Tensor, flow_px: torch.Tensor) -> torch.Tensor:
+    """grid_sample grid (align_corners=True) of the positions x + flow(x)."""
+    _, _, h, w = feat.shape
+    ys = torch.arange(h, dtype=feat.dtype, device=feat.device).view(1, h, 1)
+    xs = torch.arange(w, dtype=feat.dtype, device=feat.device).view(1, 1, w)
+    gx = (xs + flow_px[:, 0]) * (2.0 / max(w - 1, 1)) - 1.0
+    gy = (ys + flow_px[:, 1]) * (2.0 / max(h - 1, 1)) - 1.0
+    return torch.stack((gx, gy), dim=3)
+
+
+def sample_field(field: torch.Tensor, flow_px: torch.Tensor) -> torch.Tensor:
+    """``field`` (B,C,H,W) sampled at x + flow(x) (B,2,H,W, grid pixels), bilinear, border
+    extension: a flow field is continued, not zeroed, outside its grid."""
+    return F.grid_sample(field, _grid(field, flow_px), mode="bilinear",
+                         padding_mode="border", align_corners=True)
+
+
+def compose(residual: torch.Tensor, start: torch.Tensor, scale: float) -> torch.Tensor:
+    """``F(p) = r(p) + S(p + r(p))``: the flow of a residual ``r`` found after the target was
+    warped back by the start flow ``S`` (the composition of flow/prior.py and flow/dis.py).
+
+    residual, start: (B,2,H,W) in the same units; ``scale`` turns them into grid pixels
+    (FLOW_SCALE / stride for network units, 1 for pixels).
+    """
+    return residual + sample_field(start, residual * scale)
+
+
 def warp(feat: torch.Tensor, flow_px: torch.Tensor) -> torch.Tensor:
     """Backward-warp ``feat`` (B,C,H,W) by ``flow_px`` (B,2,H,W) in feature-grid pixels.
 
@@ -222,11 +256,7 @@ def warp(feat: torch.Tensor, flow_px: torch.Tensor) -> torch.Tensor:
     validity mask < 0.9999) are zeroed.
     """
     b, _, h, w = feat.shape
-    ys = torch.arange(h, dtype=feat.dtype).view(1, h, 1)
-    xs = torch.arange(w, dtype=feat.dtype).view(1, 1, w)
-    gx = (xs + flow_px[:, 0]) * (2.0 / max(w - 1, 1)) - 1.0
-    gy = (ys + flow_px[:, 1]) * (2.0 / max(h - 1, 1)) - 1.0
-    grid = torch.stack((gx, gy), dim=3)
+    grid = _grid(feat, flow_px)
     ones = feat.new_ones((b, 1, h, w))
     sampled = F.grid_sample(torch.cat((feat, ones), 1), grid, mode="bilinear",
                             padding_mode="zeros", align_corners=True)
@@ -318,37 +348,52 @@ class FlowNet(nn.Module):
                 feats.append(x)
         return feats
 
-    def decode(self, feats1: list[torch.Tensor], feats2: list[torch.Tensor]
-               ) -> list[torch.Tensor]:
-        """Flows image 1 → image 2 at levels 5, 4, 3, 2 (input pixels / 20)."""
-        r = self.config.radius
+    def decode(self, feats1: list[torch.Tensor], feats2: list[torch.Tensor],
+               start: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """Flows image 1 → image 2 at levels 5, 4, 3, 2 (input pixels / 20).
+
+        ``start`` (B, 2, H/2, W/2): a start flow on the level-2 grid in the same units
+        (the motion prior). Image-2 features of every level are then warped back by it
+        once, the decoders find the residual ``r`` and each level returns the composition
+        ``r(p) + S(p + r(p))`` (:func:`compose`); image 2 is still encoded once. None: from
+        zero flow (the same as a zero start, without the warps).
+        """
+        cfg = self.config
+        r = cfg.radius
         flows: list[torch.Tensor] = []
         flow = feat = None
         dense = None
         for lvl in (5, 4, 3, 2):
             f1, f2 = feats1[lvl - 2], feats2[lvl - 2]
+            stride = 2 ** (lvl - 1)  # level l has stride 2^(l-1): level 2 is 1/2
+            start_l = None
+            if start is not None:
+                start_l = start if lvl == 2 else F.avg_pool2d(start, 2 ** (lvl - 2))
+                f2 = warp(f2, start_l * (FLOW_SCALE / stride))
             if flow is None:
                 x = correlation(f1, f2, r)
             else:
-                stride = 2**lvl
-                f2w = warp(f2, flow * (FLOW_SCALE / stride))
+                f2w = warp(f2, flow * (FLOW_SCALE / (2 * stride if cfg.half_warp else stride)))
                 x = torch.cat((correlation(f1, f2w, r), f1, flow, feat), 1)
             pred, dense = self.decoders[str(lvl)](x)
             if flow is not None:
                 pred = pred + flow  # residual refinement of the upsampled flow
             if lvl == 2 and self.context is not None:
                 pred = pred + self.context(dense)
-            flows.append(pred)
+            flows.append(pred if start_l is None
+                         else compose(pred, start_l, FLOW_SCALE / stride))
             if lvl > 2:
                 flow = self.upflow[str(lvl)](pred)
                 feat = self.upfeat[str(lvl)](dense)
         return flows
 
-    def forward(self, x1: torch.Tensor, x2: torch.Tensor) -> list[torch.Tensor]:
-        """Flows image 1 → image 2 at levels 5..2; both images encoded in one batch."""
+    def forward(self, x1: torch.Tensor, x2: torch.Tensor, start: torch.Tensor | None = None
+                ) -> list[torch.Tensor]:
+        """Flows image 1 → image 2 at levels 5..2 (from ``start``, see :meth:`decode`); both
+        images encoded in one batch."""
         feats = self.encode(torch.cat((x1, x2), 0))
         b = x1.shape[0]
-        return self.decode([f[:b] for f in feats], [f[b:] for f in feats])
+        return self.decode([f[:b] for f in feats], [f[b:] for f in feats], start)
 
 
 def count_flops(model: FlowNet) -> dict[str, float]:
@@ -384,7 +429,7 @@ def count_flops(model: FlowNet) -> dict[str, float]:
             hd.remove()
     ncorr = (2 * cfg.radius + 1) ** 2
     for lvl in (5, 4, 3, 2):
-        s = 2**lvl
+        s = 2 ** (lvl - 1)
         totals["decoder"] += 2.0 * ncorr * cfg.encoder_channels[lvl - 1] * (h // s) * (w // s)
     totals["params"] = float(sum(p.numel() for p in model.parameters()))
     return totals

@@ -26,7 +26,9 @@ import torch
 from flownorm_vo.checkpoints import load_weights
 from flownorm_vo.errors import InputError
 from flownorm_vo.flow.base import FlowField, resize_flow
+from flownorm_vo.flow.dis import search_starts, to_uint8
 from flownorm_vo.flow.network import FLOW_SCALE, FlowNet, NetworkConfig
+from flownorm_vo.flow.prior import MotionPrior
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -92,10 +94,12 @@ def postprocess_flow(net_flow: torch.Tensor, input_size: tuple[int, int],
 
 @dataclass
 class NetworkFeatures:
-    """Encoder output of one frame: features of levels 2..5 and the caller's image size."""
+    """Encoder output of one frame: features of levels 2..5, the caller's image size and
+    the frame as 8-bit grey on the output grid (for the warp error of the start search)."""
 
     levels: list[torch.Tensor]
     image_size: tuple[int, int]  # (W0, H0) of the caller's image
+    grey: np.ndarray  # (H_in/2, W_in/2) uint8
 
 
 def bf16_supported() -> bool:
@@ -117,8 +121,9 @@ def load_network(path: str | Path) -> tuple[FlowNet, dict[str, Any]]:
     InputError naming the file and how to get weights. The card's σ is required.
     """
     p = Path(path)
-    model, card = load_weights(p, lambda d: FlowNet(NetworkConfig.from_dict(d)),
-                               "flow network", _bad)
+    # layouts saved before half_warp existed were trained with it (NetworkConfig)
+    model, card = load_weights(p, lambda d: FlowNet(NetworkConfig.from_dict(
+        {"half_warp": True, **d})), "flow network", _bad)
     if "sigma" not in card:
         raise _bad(p, "weights carry no σ (card.json 'sigma' missing)")
     return model, card
@@ -135,12 +140,19 @@ class NetworkFlowSource:
         warping and flow stay fp32) or "auto" (bf16 where oneDNN supports it natively).
         Measured on this machine's AMX CPU: decoder 35 → 27 ms, mean flow change
         0.05 px (docs/flow_network.md); σ is measured with the same setting.
+    shift_search, search_above, min_response, zero_fallback: with a motion prior, what
+        replaces DIS's search (:func:`~flownorm_vo.flow.dis.search_starts`, the same code):
+        when the flow from the prior leaves a warp error above ``search_above`` (grey
+        levels on the output grid), the prior moved by the phase-correlation shift and
+        then zero flow are tried, and the lowest warp error wins.
     """
 
     def __init__(self, weights: str | Path | None = DEFAULT_WEIGHTS, threads: int = 1,
                  output: str = "native", model: FlowNet | None = None,
                  sigma: float | None = None, name: str = "network",
-                 precision: str = "auto") -> None:
+                 precision: str = "auto", shift_search: bool = True,
+                 search_above: float = 6.0, min_response: float = 0.05,
+                 zero_fallback: bool = True) -> None:
         if output not in ("native", "image"):
             raise ValueError(f"output must be 'native' or 'image', got {output!r}")
         if precision not in ("auto", "fp32", "bf16"):
@@ -166,7 +178,12 @@ class NetworkFlowSource:
         self.output = output
         self.threads = int(threads)
         self.input_size = model.config.input_size
+        self.shift_search = bool(shift_search)
+        self.search_above = float(search_above)
+        self.min_response = float(min_response)
+        self.zero_fallback = bool(zero_fallback)
         self._lock = threading.Lock()
+        self._hann: np.ndarray | None = None
 
     def _setup_threads(self) -> None:
         if self.threads > 0 and torch.get_num_threads() != self.threads:
@@ -183,22 +200,59 @@ class NetworkFlowSource:
         self._setup_threads()
         with self._lock, torch.inference_mode(), self._autocast():
             levels = [f.float() for f in self._infer.encode(x)]
-        return NetworkFeatures(levels, (int(np.shape(image)[1]), int(np.shape(image)[0])))
+        h, w = self.input_size
+        img = np.asarray(image, np.float32)
+        if img.ndim == 3:
+            img = img[..., :3] @ np.array([0.299, 0.587, 0.114], np.float32)
+        grey = to_uint8(cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA))
+        return NetworkFeatures(levels, (int(np.shape(image)[1]), int(np.shape(image)[0])), grey)
 
-    def decode(self, host: NetworkFeatures, target: NetworkFeatures) -> FlowField:
-        """Flow host → target from cached features (σ in the returned grid's pixels)."""
+    def _flow_from(self, host: NetworkFeatures, target: NetworkFeatures,
+                   start: np.ndarray | None) -> np.ndarray:
+        """Output-grid flow (h, w, 2) float32 px from ``start`` (same grid; None: zero)."""
+        h_in, w_in = self.input_size
+        st = None
+        if start is not None:
+            hf, wf = start.shape[:2]
+            st = torch.from_numpy(np.ascontiguousarray(start.transpose(2, 0, 1)))[None].clone()
+            st[:, 0] *= w_in / wf / FLOW_SCALE  # grid px → input px / 20
+            st[:, 1] *= h_in / hf / FLOW_SCALE
+        with self._lock, torch.inference_mode(), self._autocast():
+            net_flow = self._infer.decode(host.levels, target.levels, st)[-1].float()
+        return postprocess_flow(net_flow, self.input_size)
+
+    def decode(self, host: NetworkFeatures, target: NetworkFeatures,
+               prior: MotionPrior | None = None) -> FlowField:
+        """Flow host → target from cached features (σ in the returned grid's pixels).
+
+        With a ``prior`` the decoder starts from the prior flow (target features warped
+        back by it, the residual composed as in flow/prior.py); with ``shift_search`` a
+        poor warp error also tries the prior moved by the image shift and zero flow
+        (:func:`~flownorm_vo.flow.dis.search_starts`).
+        """
         if host.image_size != target.image_size:
             raise ValueError(f"host and target sizes differ: {host.image_size} vs "
                              f"{target.image_size}")
         self._setup_threads()
-        with self._lock, torch.inference_mode(), self._autocast():
-            net_flow = self._infer.decode(host.levels, target.levels)[-1].float()
-        flow = postprocess_flow(net_flow, self.input_size)
+        hg, wg = host.grey.shape
+        start = None if prior is None else prior.on_grid(wg, hg)
+        flow = self._flow_from(host, target, start)
+        if self.shift_search and start is not None:
+            flow = search_starts(host.grey, target.grey, start,
+                                 lambda st: self._flow_from(host, target, st), flow,
+                                 self.search_above, self.min_response, self.zero_fallback,
+                                 self._window(wg, hg))
         field = FlowField(flow=flow, sigma=self.sigma, source=self.name)
         if self.output == "image":
             field = field.resized(*host.image_size)
         return field
 
-    def predict(self, host_image: np.ndarray, target_image: np.ndarray) -> FlowField:
+    def _window(self, w: int, h: int) -> np.ndarray:
+        if self._hann is None or self._hann.shape != (h, w):
+            self._hann = cv2.createHanningWindow((w, h), cv2.CV_32F)
+        return self._hann
+
+    def predict(self, host_image: np.ndarray, target_image: np.ndarray,
+                prior: MotionPrior | None = None) -> FlowField:
         """Flow host → target (two encoder passes + decoder)."""
-        return self.decode(self.encode(host_image), self.encode(target_image))
+        return self.decode(self.encode(host_image), self.encode(target_image), prior)

@@ -39,8 +39,9 @@ class FlowWorker:
         self.source = source
         self.budget_ms = float(budget_ms)
         self._split = hasattr(source, "encode") and hasattr(source, "decode")
-        self._takes_prior = (not self._split and hasattr(source, "predict")
-                             and "prior" in inspect.signature(source.predict).parameters)
+        call = source.decode if self._split else getattr(source, "predict", None)
+        self._takes_prior = (call is not None
+                             and "prior" in inspect.signature(call).parameters)
         self._keyframes: dict[int, Any] = {}
         self._recent: OrderedDict[int, Any] = OrderedDict()
         self._recent_max = max(1, int(recent_frames))
@@ -50,6 +51,7 @@ class FlowWorker:
         self.late = 0
         self.delivered = 0
         self.encodes = 0
+        self.cache_hits = 0  # predictions that reused a cached keyframe's features
         self._thread = threading.Thread(target=self._loop, name="flow-worker", daemon=True)
         self._thread.start()
 
@@ -62,7 +64,7 @@ class FlowWorker:
         reference→frame flow. The future holds the FlowField (None without reference).
 
         ``prior`` (a :class:`~flownorm_vo.flow.prior.MotionPrior`) goes to sources whose
-        ``predict`` takes one (DIS); the network source ignores it.
+        ``predict`` (DIS) or ``decode`` (the network) takes one.
         """
         if self._closed:
             raise RuntimeError("FlowWorker is closed")
@@ -121,6 +123,8 @@ class FlowWorker:
 
     def _decode(self, host: Any, target: Any, prior: Any) -> FlowField:
         if self._split:
+            if prior is not None and self._takes_prior:
+                return self.source.decode(host, target, prior=prior)
             return self.source.decode(host, target)
         if prior is not None and self._takes_prior:
             return self.source.predict(host, target, prior=prior)
@@ -153,6 +157,7 @@ class FlowWorker:
                     while len(self._recent) > self._recent_max:
                         self._recent.popitem(last=False)
                     host = self._keyframes.get(reference_id) if reference_id is not None else None
+                    self.cache_hits += host is not None
                 flow = self._decode(host, features, prior) if host is not None else None
                 fut.set_result(flow)
             except BaseException as exc:  # surfaces in the caller's wait()
