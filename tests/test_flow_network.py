@@ -370,3 +370,32 @@ def test_network_start_search_keeps_the_lower_warp_error() -> None:
     assert float(np.abs(far.on_grid(160, 120)).mean()) > 20.0
     flow = src.decode(fa, fa, far).flow
     assert float(np.abs(flow).max()) < 1e-3  # zero flow chosen: the image did not move
+
+
+def test_training_samples_crop_carry_a_start_and_one_step_runs(tmp_path) -> None:
+    import json
+
+    from flownorm_vo.flow.train import TrainConfig, curriculum, make_flow_sample, train_step
+
+    path = tmp_path / "prior_error.json"
+    path.write_text(json.dumps({"pairs": [
+        {"mean": [4.0, 0.0], "gradient": [[0.0, 0.0], [0.0, 0.0]], "rest_rms": 0.0,
+         "epe_median": 4.0}]}))
+    from flownorm_vo.training_layers import StartErrors
+
+    cfg = TrainConfig(crop=(64, 96), layer_fraction=1.0, start_fraction=1.0,
+                      prior_errors=str(path), batch_size=2)
+    starts = StartErrors(path)
+    samples = [make_flow_sample(np.random.default_rng(i), cfg, 1.0, starts) for i in range(2)]
+    for s in samples:
+        assert s["images"].shape == (2, 64, 96) and s["start"].shape == (2, 64, 96)
+        assert s["has_start"] == 1.0
+        # the start is the smoothed ground truth plus the 4 px measured error
+        assert float(np.median(np.linalg.norm(s["start"] - s["flow"], axis=0))) > 3.0
+    assert curriculum(0, 100) == pytest.approx(0.3) and curriculum(200, 100) == 1.0
+    batch = {k: torch.as_tensor(np.stack([s[k] for s in samples]))
+             for k in ("images", "flow", "valid", "start")}
+    model = FlowNet(SMALL)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    loss, epes = train_step(model, opt, batch, cfg)
+    assert np.isfinite(loss) and len(epes) == 4

@@ -184,16 +184,15 @@ def make_flow_sample(rng: np.random.Generator, cfg: TrainConfig, scale: float,
         s = make_layer_sample(rng, cfg.layers, cfg.data, augment=augment, shift_scale=scale)
     else:
         s = make_sample(rng, cfg.data, augment=augment)
-    if crop:
-        s = _crop(s, rng, tuple(cfg.crop))
     s = {k: s[k] for k in ("images", "flow", "valid")}
     if starts is not None and rng.uniform() < cfg.start_fraction:
+        # on the whole pair: its errors are in pixels of the 320-wide image, not the crop
         s["start"] = starts.start(rng, s["flow"], s["valid"], scale)
         s["has_start"] = np.float32(1.0)
     else:
         s["start"] = np.zeros_like(s["flow"])
         s["has_start"] = np.float32(0.0)
-    return s
+    return _crop(s, rng, tuple(cfg.crop)) if crop else s
 
 
 class FlowPairStream(torch.utils.data.IterableDataset):
