@@ -2,7 +2,7 @@
 # Keys and defaults: flownorm_vo/flow/train.py TrainConfig; override with --set key=value.
 out_dir: runs/train_flow        # ignored folder (/runs/); last.pt, best.pt, history.jsonl
 seed: 0
-iterations: 30000               # a few 10k: ~14 h of one CPU core at ~1.7 s/it (160x224, batch 4)
+iterations: 30000               # a few 10k: 5-17 h of one CPU core at 0.6-2 s/it (160x224, batch 4)
 iters_per_epoch: 250            # validation EPE after every epoch
 batch_size: 4                   # more Adam steps per CPU-second than 8 early on
 lr: 4.0e-4                      # paper 1e-4; from scratch on CPU we need faster progress
