@@ -64,6 +64,7 @@ def main() -> int:
     if args.channels_last:
         model = model.to(memory_format=torch.channels_last)
     src = NetworkFlowSource(model=model, sigma=float(card["sigma"]), threads=args.threads,
+                            use_prior=True,
                             precision=args.precision)
     rng = np.random.default_rng(0)
     w, h = args.size

@@ -141,7 +141,9 @@ def export(model: FlowNet, ck: dict[str, Any], res: dict[str, Any], out_dir: Pat
     sigma = res["all"]["network"]["sigma"]
     card = {
         "model": "shrunken PWC-Net (flownorm_vo/flow/network.py), docs/flow_network.md",
-        "date": "2026-12-14",
+        "date": time.strftime("%Y-%m-%d"),
+        # weights trained on the residual task take the VO's motion prior (NetworkFlowSource)
+        "trained_with_prior": float((run_config or {}).get("start_fraction", 0.0)) > 0.0,
         "trained_on": "CPU (trained on CPU, 1 torch thread, shared 2-core machine)",
         "iterations": int(ck.get("iteration", 0)),
         "epoch": int(ck.get("epoch", 0)),

@@ -128,7 +128,8 @@ def load_source(args: argparse.Namespace) -> NetworkFlowSource:
         model = FlowNet(NetworkConfig.from_dict(ck["network"]))
         model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
         return NetworkFlowSource(model=model.eval(), sigma=1.0, precision=args.precision)
-    return NetworkFlowSource(args.weights, precision=args.precision)
+    # the prior path is measured whatever the card says (NetworkFlowSource.use_prior)
+    return NetworkFlowSource(args.weights, precision=args.precision, use_prior=True)
 
 
 def main() -> int:

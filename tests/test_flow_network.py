@@ -399,3 +399,15 @@ def test_training_samples_crop_carry_a_start_and_one_step_runs(tmp_path) -> None
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     loss, epes = train_step(model, opt, batch, cfg)
     assert np.isfinite(loss) and len(epes) == 4
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
+def test_weights_without_prior_training_ignore_the_prior() -> None:
+    src = NetworkFlowSource(DEFAULT_WEIGHTS, precision="fp32")
+    assert src.use_prior is False  # the 2026-12-14 card has no trained_with_prior
+    rng = np.random.default_rng(10)
+    a, b = _textured(rng, 480, 640), _textured(rng, 480, 640)
+    fa, fb = src.encode(a), src.encode(b)
+    np.testing.assert_array_equal(src.decode(fa, fb, _prior()).flow, src.decode(fa, fb).flow)
+    assert NetworkFlowSource(DEFAULT_WEIGHTS, use_prior=True).use_prior
+    assert NetworkFlowSource(model=src.model, sigma=1.0).use_prior

@@ -140,6 +140,9 @@ class NetworkFlowSource:
         warping and flow stay fp32) or "auto" (bf16 where oneDNN supports it natively).
         Measured on this machine's AMX CPU: decoder 35 → 27 ms, mean flow change
         0.05 px (docs/flow_network.md); σ is measured with the same setting.
+    use_prior: whether ``decode`` uses a motion prior it is given; None: for loaded weights
+        the card's ``trained_with_prior`` (absent: False — the 2026-12-14 weights never saw
+        a start and get worse from one, docs/flow_network.md), for a given model True.
     shift_search, search_above, min_response, zero_fallback: with a motion prior, what
         replaces DIS's search (:func:`~flownorm_vo.flow.dis.search_starts`, the same code):
         when the flow from the prior leaves a warp error above ``search_above`` (grey
@@ -150,7 +153,8 @@ class NetworkFlowSource:
     def __init__(self, weights: str | Path | None = DEFAULT_WEIGHTS, threads: int = 1,
                  output: str = "native", model: FlowNet | None = None,
                  sigma: float | None = None, name: str = "network",
-                 precision: str = "auto", shift_search: bool = True,
+                 precision: str = "auto", use_prior: bool | None = None,
+                 shift_search: bool = True,
                  search_above: float = 6.0, min_response: float = 0.05,
                  zero_fallback: bool = True) -> None:
         if output not in ("native", "image"):
@@ -159,6 +163,7 @@ class NetworkFlowSource:
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
         self.precision = ("bf16" if bf16_supported() else "fp32") if precision == "auto" \
             else precision
+        loaded = model is None
         if model is None:
             if weights is None:
                 raise ValueError("give weights or model")
@@ -167,6 +172,9 @@ class NetworkFlowSource:
             self.card = card
         else:
             self.card = {}
+        if use_prior is None:  # loaded weights: their card says; a given model: yes
+            use_prior = bool(self.card.get("trained_with_prior", False)) if loaded else True
+        self.use_prior = bool(use_prior)
         if sigma is None or not sigma > 0:
             raise ValueError(f"sigma must be > 0, got {sigma}")
         self.model = model.eval()
@@ -235,7 +243,7 @@ class NetworkFlowSource:
                              f"{target.image_size}")
         self._setup_threads()
         hg, wg = host.grey.shape
-        start = None if prior is None else prior.on_grid(wg, hg)
+        start = None if prior is None or not self.use_prior else prior.on_grid(wg, hg)
         flow = self._flow_from(host, target, start)
         if self.shift_search and start is not None:
             flow = search_starts(host.grey, target.grey, start,
