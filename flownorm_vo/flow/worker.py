@@ -53,8 +53,8 @@ class FlowWorker:
         self.source = source
         self.budget_ms = float(budget_ms)
         self._split = hasattr(source, "encode") and hasattr(source, "decode")
-        params = (inspect.signature(source.predict).parameters
-                  if not self._split and hasattr(source, "predict") else {})
+        call = source.decode if self._split else getattr(source, "predict", None)
+        params = inspect.signature(call).parameters if call is not None else {}
         self._takes_prior = "prior" in params
         self._takes_shift = "shift_search" in params
         self._keyframes: dict[int, Any] = {}
@@ -73,6 +73,7 @@ class FlowWorker:
         self.shift_search = True
         self.delivered = 0
         self.encodes = 0
+        self.cache_hits = 0  # predictions that reused a cached keyframe's features
         self._thread = threading.Thread(target=self._loop, name="flow-worker", daemon=True)
         self._thread.start()
 
@@ -85,7 +86,7 @@ class FlowWorker:
         reference→frame flow. The future holds the FlowField (None without reference).
 
         ``prior`` (a :class:`~flownorm_vo.flow.prior.MotionPrior`) goes to sources whose
-        ``predict`` takes one (DIS); the network source ignores it. See :attr:`decode` and
+        ``predict`` (DIS) or ``decode`` (the network) takes one. See :attr:`decode` and
         :attr:`shift_search` for what the degradation policy turns off.
         """
         if self._closed:
@@ -183,13 +184,13 @@ class FlowWorker:
 
     def _decode(self, host: Any, target: Any, prior: Any, shift_search: bool = True
                 ) -> FlowField:
-        if self._split:
-            return self.source.decode(host, target)
         kwargs: dict[str, Any] = {}
         if prior is not None and self._takes_prior:
             kwargs["prior"] = prior
         if not shift_search and self._takes_shift:
             kwargs["shift_search"] = False
+        if self._split:
+            return self.source.decode(host, target, **kwargs)
         return self.source.predict(host, target, **kwargs)
 
     def _loop(self) -> None:
@@ -229,6 +230,7 @@ class FlowWorker:
                 with self._lock:
                     self._remember(frame_id, features)
                     host = self._keyframes.get(reference_id) if reference_id is not None else None
+                    self.cache_hits += host is not None
                 flow = self._decode(host, features, prior, shift) if host is not None else None
                 fut.set_result(flow)
             except BaseException as exc:  # surfaces in the caller's wait()
