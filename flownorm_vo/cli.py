@@ -169,8 +169,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     handler = getattr(commands, "cmd_" + args.command.replace("-", "_"))
     notice = CompileNotice().install() if args.command in COMPILING_COMMANDS else None
+    ok = False
     try:
-        return int(handler(args) or 0)
+        code = int(handler(args) or 0)
+        ok = code == 0
+        return code
     except FlownormError as exc:
         if args.debug:
             raise
@@ -194,7 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     finally:
         if notice is not None:
-            notice.close()
+            notice.close(report=ok)
 
 
 if __name__ == "__main__":

@@ -114,14 +114,15 @@ class CompileNotice:
             if self._depth == 0:
                 self.seconds += time.perf_counter() - self._t0
 
-    def close(self) -> None:
-        """Unregister; report the compile time if anything compiled."""
+    def close(self, report: bool = True) -> None:
+        """Unregister; with ``report``, say how long compiling took if anything compiled
+        (a failed command leaves its one-line error the last line)."""
         if self._listener is not None:
             import numba.core.event as ev
 
             ev.unregister("numba:compile", self._listener)  # type: ignore[arg-type]
             self._listener = None
-        if self.count:
+        if report and self.count:
             self._write(f"flownorm-vo: compiled {self.count} kernels in {self.seconds:.0f} s "
                         "(later runs load them from the cache)")
 

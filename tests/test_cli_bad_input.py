@@ -29,9 +29,14 @@ def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
                           text=True, timeout=120)
 
 
+COMPILE_NOTICE = "flownorm-vo: compiling the numba kernels on first use"
+
+
 def assert_one_line_error(res: subprocess.CompletedProcess[str], *needles: str) -> str:
-    """Exit 2, exactly one stderr line starting ``flownorm-vo: error:`` holding every needle."""
-    lines = res.stderr.strip().splitlines()
+    """Exit 2, exactly one stderr line starting ``flownorm-vo: error:`` holding every needle
+    (besides the notice a cold numba cache prints when compiling starts)."""
+    lines = [ln for ln in res.stderr.strip().splitlines()
+             if not ln.startswith(COMPILE_NOTICE)]
     assert res.returncode == 2, (res.returncode, res.stderr[-2000:])
     assert "Traceback" not in res.stderr
     assert len(lines) == 1, res.stderr

@@ -178,7 +178,8 @@ def _substitute(text: str, inp: dict[str, Path], tiny: bool) -> list[str]:
         "k=v": "dataset.skip=2", "key=value": "dataset.skip=2",
         "data/MH_01_easy": seq, "data/kitti/dataset/sequences/07": seq,
         "phone.mp4": str(inp["video"]), "calibration.yaml": f"{seq}/camera.txt",
-        "data/room": str(scratch / "room"),
+        # `synth --out data/room` writes it; commands that read it get the tiny sequence
+        "data/room": str(scratch / "room") if "synth" in text.split() else seq,
         "SPEC": str(ROOT / "configs/experiments/pairs_quick.yaml"),
     }
     args = shlex.split(_expand(text))

@@ -25,7 +25,8 @@ def run_cli(*args: str, env: dict[str, str] | None = None,
 
 def one_error_line(res: subprocess.CompletedProcess[str]) -> str:
     assert res.returncode == 2, res.stderr
-    lines = res.stderr.strip().splitlines()
+    lines = [ln for ln in res.stderr.strip().splitlines()  # a cold cache's compile notice
+             if not ln.startswith("flownorm-vo: compiling the numba kernels")]
     assert len(lines) == 1, res.stderr
     return lines[0]
 
