@@ -30,52 +30,15 @@ from flownorm_vo.backend.window import (
 )
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.geometry.lie import se3_exp
+from flownorm_vo.synth.plane import plane_keyframes
 
 W, H = 160, 120
 K = np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
-PLANE_Z = 3.0
-
-
-def texture(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
-    return (120 + 50 * np.sin(3.1 * X + 0.4) * np.cos(2.7 * Y - 0.3)
-            + 30 * np.sin(9.0 * X - 6.0 * Y) + 20 * np.cos(7.0 * Y + 5.0 * X))
-
-
-def render(T_world_cam: np.ndarray) -> np.ndarray:
-    """(H, W) float32 image of the textured plane Z = PLANE_Z seen from T_world_cam."""
-    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
-    d = np.stack([(x - K[0, 2]) / K[0, 0], (y - K[1, 2]) / K[1, 1], np.ones_like(x)], -1)
-    dw = d @ T_world_cam[:3, :3].T
-    o = T_world_cam[:3, 3]
-    s = (PLANE_Z - o[2]) / dw[..., 2]
-    X = o[0] + s * dw[..., 0]
-    Y = o[1] + s * dw[..., 1]
-    return texture(X, Y).astype(np.float32)
-
-
-def true_idepth(T_world_cam: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-    dw = d @ T_world_cam[:3, :3].T
-    return dw[:, 2] / (PLANE_Z - T_world_cam[2, 3])  # 1 / z_cam
 
 
 def make_window(rng: np.random.Generator, F: int = 3, n_per: int = 25) -> list:
-    """Keyframes (SimpleNamespace like system.Keyframe) on the plane scene, ground truth."""
-    from flownorm_vo.state import ActivePoints
-
-    kfs = []
-    for f in range(F):
-        xi = np.zeros(6)
-        if f:
-            xi[:3] = rng.normal(0, 0.08, 3)
-            xi[3:] = rng.normal(0, 0.02, 3)
-        T = se3_exp(xi)
-        u = rng.integers(20, W - 20, n_per).astype(np.float64)
-        v = rng.integers(20, H - 20, n_per).astype(np.float64)
-        pts = ActivePoints(u, v, true_idepth(T, u, v))
-        kfs.append(SimpleNamespace(frame_index=10 * f, T_world_cam=T, affine=np.zeros(2),
-                                   pyramid=Pyramid(render(T), K), active=pts, points_out=0))
-    return kfs
+    """Keyframes (SimpleNamespace like state.Keyframe) on the plane scene, ground truth."""
+    return plane_keyframes(rng, K, W, H, F, n_per)
 
 
 def problem(seed: int = 0, F: int = 3, n_per: int = 25) -> tuple[WindowProblem, list]:

@@ -16,35 +16,12 @@ import numpy as np
 
 def synthetic_window(n_frames: int = 4, n_per: int = 60, seed: int = 0
                      ) -> tuple[list[SimpleNamespace], np.ndarray]:
-    """Keyframes (``system.Keyframe``-like) looking at a textured plane, and K (160×120)."""
-    from flownorm_vo.frontend.pyramid import Pyramid
-    from flownorm_vo.geometry.lie import se3_exp
-    from flownorm_vo.state import ActivePoints
+    """Keyframes looking at a textured plane (:func:`flownorm_vo.synth.plane.plane_keyframes`,
+    the back-end tests' scene), and K (160×120)."""
+    from flownorm_vo.synth.plane import plane_keyframes
 
-    w, h, z = 160, 120, 3.0
     K = np.array([[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]])
-    rng = np.random.default_rng(seed)
-    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
-    frames = []
-    for f in range(n_frames):
-        xi = np.zeros(6)
-        if f:
-            xi[:3] = rng.normal(0, 0.08, 3)
-            xi[3:] = rng.normal(0, 0.02, 3)
-        T = se3_exp(xi)
-        d = np.stack([(x - K[0, 2]) / K[0, 0], (y - K[1, 2]) / K[1, 1], np.ones_like(x)], -1)
-        dw = d @ T[:3, :3].T
-        s = (z - T[2, 3]) / dw[..., 2]
-        X, Y = T[0, 3] + s * dw[..., 0], T[1, 3] + s * dw[..., 1]
-        img = (120 + 50 * np.sin(3.1 * X) * np.cos(2.7 * Y) + 30 * np.sin(9 * X - 6 * Y))
-        u = rng.integers(20, w - 20, n_per).astype(np.float64)
-        v = rng.integers(20, h - 20, n_per).astype(np.float64)
-        dp = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-        idepth = (dp @ T[:3, :3].T)[:, 2] / (z - T[2, 3])
-        frames.append(SimpleNamespace(frame_index=10 * f, T_world_cam=T, affine=np.zeros(2),
-                                      pyramid=Pyramid(img.astype(np.float32), K),
-                                      active=ActivePoints(u, v, idepth)))
-    return frames, K
+    return plane_keyframes(np.random.default_rng(seed), K, 160, 120, n_frames, n_per), K
 
 
 def exercise_backend(cfg: Any) -> None:

@@ -1,10 +1,14 @@
-"""Two views of a textured plane with exact geometry: tracker tests and benchmarks.
+"""Textured planes with exact geometry: tracker and back-end tests, benchmarks, warm-up.
 
-The host image is smoothed multi-scale noise; the target is the host warped through a known
-plane ``n·X = d`` (host frame) and pose ``T_target_host`` with bilinear sampling (cv2.remap).
+Two views: the host image is smoothed multi-scale noise; the target is the host warped
+through a known plane ``n·X = d`` (host frame) and pose ``T_target_host`` with bilinear
+sampling (cv2.remap). A keyframe window: frames looking at the world plane ``Z = z`` with
+an analytic texture (:func:`plane_keyframes`), the back end's test and warm-up scene.
 """
 
 from __future__ import annotations
+
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -91,3 +95,56 @@ class OracleFlow:
 
     def sigma_at_level(self, level, image_size):
         return self.sigma * 0.5**level
+
+
+def world_plane_texture(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Intensity (0..255) of the world plane at (X, Y): smooth sinusoids, rich gradients."""
+    return (120 + 50 * np.sin(3.1 * X + 0.4) * np.cos(2.7 * Y - 0.3)
+            + 30 * np.sin(9.0 * X - 6.0 * Y) + 20 * np.cos(7.0 * Y + 5.0 * X))
+
+
+def _rays_world(T_world_cam: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray
+                ) -> np.ndarray:
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    return d @ T_world_cam[:3, :3].T
+
+
+def render_world_plane(T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int,
+                       plane_z: float = 3.0) -> np.ndarray:
+    """(height, width) float32 image of the plane ``Z = plane_z`` seen from T_world_cam."""
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    dw = _rays_world(T_world_cam, K, x, y)
+    o = T_world_cam[:3, 3]
+    s = (plane_z - o[2]) / dw[..., 2]
+    return world_plane_texture(o[0] + s * dw[..., 0], o[1] + s * dw[..., 1]).astype(np.float32)
+
+
+def world_plane_idepth(T_world_cam: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray,
+                       plane_z: float = 3.0) -> np.ndarray:
+    """True inverse depth (1 / z_cam) of pixels (u, v) on the plane ``Z = plane_z``."""
+    return _rays_world(T_world_cam, K, u, v)[:, 2] / (plane_z - T_world_cam[2, 3])
+
+
+def plane_keyframes(rng: np.random.Generator, K: np.ndarray, width: int, height: int,
+                    n_frames: int = 3, n_per: int = 25, plane_z: float = 3.0,
+                    margin: int = 20) -> list[SimpleNamespace]:
+    """A keyframe window (``state.Keyframe``-like) on the world plane with true inverse
+    depths: frame 0 at the origin, the others perturbed (rotation σ 0.08, translation σ
+    0.02); ``n_per`` random points per keyframe ``margin`` px inside the image."""
+    from flownorm_vo.frontend.pyramid import Pyramid
+    from flownorm_vo.state import ActivePoints
+
+    kfs = []
+    for f in range(n_frames):
+        xi = np.zeros(6)
+        if f:
+            xi[:3] = rng.normal(0, 0.08, 3)
+            xi[3:] = rng.normal(0, 0.02, 3)
+        T = se3_exp(xi)
+        u = rng.integers(margin, width - margin, n_per).astype(np.float64)
+        v = rng.integers(margin, height - margin, n_per).astype(np.float64)
+        pts = ActivePoints(u, v, world_plane_idepth(T, K, u, v, plane_z))
+        img = render_world_plane(T, K, width, height, plane_z)
+        kfs.append(SimpleNamespace(frame_index=10 * f, T_world_cam=T, affine=np.zeros(2),
+                                   pyramid=Pyramid(img, K), active=pts, points_out=0))
+    return kfs
