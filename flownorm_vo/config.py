@@ -143,6 +143,10 @@ class MappingConfig:
         0.7, "a keyframe whose brightness |log exposure ratio| to the newest exceeds this "
         "leaves the window (DSO maxLogAffFacInWindow)", low=0.0
     )
+    marginalize_after_ba: bool = option(
+        False, "DSO's order: keyframes flagged to leave stay through the new keyframe's BA "
+        "(max_keyframes + 1 in it) and are marginalised after it; false: before it"
+    )
     immature_density: int = option(1500, "immature points selected per new keyframe", low=10)
     point_density: int = option(2000, "active points wanted in the window", low=10)
     activation_gn_iterations: int = option(

@@ -13,12 +13,11 @@
    is a loss: the window is dropped, initialisation restarts here at the last good pose;
 4. DSO's keyframe rule, then the mapping job (:mod:`.backend.mapper`): trace the immature
    points; a keyframe enters the window, activates points, runs the windowed BA and
-   publishes a new tracking reference. Deterministic mode maps in line, real-time mode
-   in the mapping thread (:class:`~.backend.mapper.MappingThread`).
+   publishes a new tracking reference; deterministic mode maps in line, real-time mode in
+   the mapping thread (:class:`~.backend.mapper.MappingThread`).
 
-The window's records are in :mod:`flownorm_vo.state`. Poses: ``T_world_cam`` is
-camera-to-world; trial poses and tracker results are ``T_target_host`` with the newest
-keyframe as host; brightness as in :mod:`.frontend.brightness`.
+Window records: :mod:`flownorm_vo.state`. Poses: ``T_world_cam`` is camera-to-world;
+trial poses and tracker results are ``T_target_host`` with the newest keyframe as host.
 """
 
 from __future__ import annotations
@@ -67,9 +66,8 @@ class System:
         """``external_flow``: every frame's flow comes as ``process(..., flow=...)`` (the
         ground-truth oracle), from :attr:`flow_host_index` to the frame."""
         self.cfg = cfg
-        self.K = np.asarray(K, np.float64)
+        self.K, self.method = np.asarray(K, np.float64), cfg.method
         self.width, self.height = int(width), int(height)
-        self.method = cfg.method
         self.flow_source = flow_source
         if self.method in ("flownorm", "flowinit") and flow_source is None and not external_flow:
             raise ValueError(f"method {self.method!r} needs a flow source")
@@ -211,13 +209,15 @@ class System:
                            timings_ms=timings, extra={"initialized": True})
 
     def _insert_keyframe(self, kf: Keyframe, exposure: float | None) -> None:
-        gone = self.mapper.add_keyframe(kf, exposure)
-        for g in gone:
-            log.debug("keyframe %d left the window", g.frame_index)
-            self.worker.evict(g.frame_index)
-            g.release()
+        self._release(self.mapper.add_keyframe(kf, exposure))
         self.keyframes_all.append(kf)
         self.sink.on_keyframes(self.keyframe_records())
+
+    def _release(self, gone: list[Keyframe]) -> None:
+        """Keyframes that left the window: the flow worker forgets them, images go."""
+        for g in gone:
+            self.worker.evict(g.frame_index)
+            g.release()
 
     def keyframe_records(self) -> list[KeyframeRecord]:
         """Every keyframe's latest pose (the BA refines those still in the window)."""
@@ -349,7 +349,7 @@ class System:
         kf = Keyframe(f.frame_index, f.timestamp, job.pyramid, f.T_world_cam, f.affine,
                       self.mapper.new_immature(job.pyramid))
         self._insert_keyframe(kf, f.exposure)
-        self.mapper.refine(kf)
+        self._release(self.mapper.refine(kf))
         self._publish_reference()
 
     def _drain(self) -> None:

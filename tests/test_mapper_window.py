@@ -23,8 +23,8 @@ def _kf(index: int, x: float, live: int, out: int, a: float = 0.0) -> SimpleName
                            immature=[], points_out=out)
 
 
-def _mapper(window: list) -> Mapper:
-    m = Mapper(MappingConfig(), K, 160, 120, seed=0)
+def _mapper(window: list, **cfg: object) -> Mapper:
+    m = Mapper(MappingConfig(**cfg), K, 160, 120, seed=0)
     m.window = list(window)
     m.first_keyframe = window[0].frame_index
     return m
@@ -63,6 +63,30 @@ def test_distance_score_never_picks_the_first_keyframe() -> None:
     assert len(gone) == 1 and gone[0].frame_index != 0
 
 
+def test_dso_order_keeps_flagged_keyframes_through_the_next_ba() -> None:
+    # a full window (7): #10 has no live point, and one more goes by distance. With
+    # marginalize_after_ba both stay in for the new keyframe's BA (8 keyframes in it)
+    # and leave when refine ends (the distance score then also counts #10's position, as
+    # DSO's does, so its pick may differ from the default order's)
+    win = [_kf(0, 0.0, 200, 50), _kf(10, 0.1, 0, 400)] + [
+        _kf(10 * i, 0.1 * i, 300, 0) for i in range(2, 7)] + [_kf(65, 0.65, 300, 0)]
+    m0 = _mapper(win)
+    before = [k.frame_index for k in m0.add_keyframe(_kf(70, 0.7, 0, 0))]
+    assert len(before) == 2 and before[0] == 10
+    m = _mapper(win, marginalize_after_ba=True, bundle_adjustment=False)
+    new = _kf(70, 0.7, 0, 0)
+    assert m.add_keyframe(new) == []
+    assert len(m.window) == 9  # the new one and the two flagged are in for the BA
+    seen = []
+    m.prune_out_of_view = m.activate = lambda newest: 0  # window bookkeeping only
+    m.optimize = lambda iterations=None: seen.append(len(m.window))
+    gone = m.refine(new)
+    assert seen == [9]
+    ids = [k.frame_index for k in gone]
+    assert len(ids) == 2 and ids[0] == 10 and 0 not in ids and 70 not in ids
+    assert len(m.window) == len(m0.window) == 7 and m.flagged == []
+
+
 def test_activation_refines_candidates_and_holds_back_weak_ones() -> None:
     """DSO's optimizeImmaturePoint: Gauss–Newton on the window pulls a candidate's inverse
     depth to the truth; one whose depth the window hardly constrains (a keyframe pair
@@ -70,12 +94,14 @@ def test_activation_refines_candidates_and_holds_back_weak_ones() -> None:
     from test_backend import H as H_PLANE
     from test_backend import K as K_PLANE
     from test_backend import W as W_PLANE
-    from test_backend import make_window, true_idepth
+    from test_backend import make_window
+
+    from flownorm_vo.synth.plane import world_plane_idepth
 
     kfs = make_window(np.random.default_rng(21), F=3, n_per=40)
     host = kfs[0]
     u, v = host.active.u, host.active.v
-    truth = true_idepth(host.T_world_cam, u, v)
+    truth = world_plane_idepth(host.T_world_cam, K_PLANE, u, v)
     start = truth * np.random.default_rng(3).uniform(0.9, 1.1, u.size)
     for kf in kfs:
         kf.immature = SimpleNamespace(u=u.astype(np.float32), v=v.astype(np.float32))

@@ -88,6 +88,7 @@ class Mapper:
         self.min_act_dist = 2.0
         self.first_keyframe = -1  # frame index of the map's first keyframe (never by distance)
         self.exposure0: float | None = None  # its exposure (ms): the brightness origin
+        self.flagged: list[Keyframe] = []  # leave at the end of the next refine (DSO order)
         #: images are photometrically corrected (irradiance ∝ exposure): known exposures then
         #: fix the keyframes' brightness in the BA (run.py clears it for uncorrected data)
         self.photometric_linear = True
@@ -361,7 +362,7 @@ class Mapper:
         return removed
 
     def add_keyframe(self, kf: Keyframe, exposure: float | None = None) -> list[Keyframe]:
-        """Insert a keyframe; return the keyframes that left the window.
+        """Insert a keyframe; return the keyframes that left the window now.
 
         The first keyframe of a map (empty window: start or reset) is its brightness and
         scale origin: ``first_keyframe``, and its ``exposure`` (ms) is t₀. With known
@@ -371,31 +372,52 @@ class Mapper:
         DSO's ``flagFramesForMarginalization`` (before the new keyframe goes in): every
         keyframe with fewer than ``min_points_remaining`` of its points still live (active +
         immature vs. those marginalised or dropped), or whose brightness is more than
-        ``max_log_affine_in_window`` off the newest's, leaves while more than
+        ``max_log_affine_in_window`` off the newest's, is flagged while more than
         ``min_keyframes`` stay; then, while the window would exceed ``max_keyframes``, the
-        one with the largest distance score (:meth:`_choose_marginalized`).
+        one with the largest distance score (:meth:`_choose_marginalized`). With
+        ``marginalize_after_ba`` (DSO's order) the flagged keyframes stay through the next
+        :meth:`refine` — its BA sees ``max_keyframes`` + 1 keyframes, the new one's
+        residuals into them included — and leave at its end (:meth:`refine` returns them);
+        otherwise they leave here, before the BA.
         """
         cfg = self.cfg
-        gone: list[Keyframe] = []
+        gone = self._flush_flagged()
         if not self.window:
             self.first_keyframe, self.exposure0 = kf.frame_index, exposure
         if self.photometric_linear and exposure and self.exposure0:
             kf.affine_prior = np.array([math.log(exposure / self.exposure0), 0.0])
+        defer = cfg.marginalize_after_ba
+        flagged: list[Keyframe] = []
         if self.window:
             latest = self.window[-1]
-            flagged = [
-                k for k in self.window
-                if (len(k.active) + len(k.immature) < cfg.min_points_remaining
-                    * (len(k.active) + len(k.immature) + k.points_out))
-                or abs(float(k.affine[0] - latest.affine[0])) > cfg.max_log_affine_in_window
-            ]
-            for victim in flagged:
-                if len(self.window) <= cfg.min_keyframes:
+            for k in list(self.window):
+                if len(self.window) - len(flagged) <= cfg.min_keyframes:
                     break
-                self._marginalize(victim, gone)
+                if (len(k.active) + len(k.immature) < cfg.min_points_remaining
+                        * (len(k.active) + len(k.immature) + k.points_out)
+                        or abs(float(k.affine[0] - latest.affine[0]))
+                        > cfg.max_log_affine_in_window):
+                    if defer:
+                        flagged.append(k)
+                    else:
+                        self._marginalize(k, gone)
         self.window.append(kf)
-        while len(self.window) > cfg.max_keyframes:
-            self._marginalize(self._choose_marginalized(), gone)
+        while len(self.window) - len(flagged) > cfg.max_keyframes:
+            victim = self._choose_marginalized(exclude=flagged)
+            if defer:
+                flagged.append(victim)
+            else:
+                self._marginalize(victim, gone)
+        self.flagged = flagged
+        return gone
+
+    def _flush_flagged(self) -> list[Keyframe]:
+        """Marginalise the keyframes flagged by :meth:`add_keyframe`; return them."""
+        gone: list[Keyframe] = []
+        for victim in self.flagged:
+            if any(k is victim for k in self.window):
+                self._marginalize(victim, gone)
+        self.flagged = []
         return gone
 
     def _marginalize(self, victim: Keyframe, gone: list[Keyframe]) -> None:
@@ -405,15 +427,16 @@ class Mapper:
         gone.append(victim)
         self.map_points.append(self._world(victim))
 
-    def _choose_marginalized(self) -> Keyframe:
+    def _choose_marginalized(self, exclude: list[Keyframe] | tuple = ()) -> Keyframe:
         """DSO's distance score: far from the newest keyframe, close to the others. The
         map's first keyframe is never chosen (DSO: ``frameID == 0``); only the points rule
-        removes it."""
+        removes it. ``exclude``: keyframes already flagged (not chosen again)."""
         newest = self.window[-1]
         pos = [kf.T_world_cam[:3, 3] for kf in self.window]
         best, best_score = self.window[0], -math.inf
         for i, kf in enumerate(self.window[:-1]):
-            if kf.frame_index == self.first_keyframe and len(self.window) > 2:
+            if any(kf is x for x in exclude) or (kf.frame_index == self.first_keyframe
+                                 and len(self.window) > 2):
                 continue
             d_new = float(np.linalg.norm(pos[i] - newest.T_world_cam[:3, 3]))
             s = sum(
@@ -425,15 +448,18 @@ class Mapper:
                 best, best_score = kf, score
         return best
 
-    def refine(self, newest: Keyframe) -> None:
+    def refine(self, newest: Keyframe) -> list[Keyframe]:
         """Map a new keyframe (already inserted): move the points that left its view to the
         map, activate converged immature points, optimise the window (with at most
-        :attr:`ba_iterations` LM iterations when set: graceful degradation)."""
+        :attr:`ba_iterations` LM iterations when set: graceful degradation), then
+        marginalise the keyframes :meth:`add_keyframe` flagged; return those."""
         t0 = time.perf_counter()
         self.prune_out_of_view(newest)
         self.activate(newest)
         self.optimize(self.ba_iterations)
+        gone = self._flush_flagged()
         self.timings_ms["refine"].append((time.perf_counter() - t0) * 1e3)
+        return gone
 
     def timing_report(self) -> dict[str, dict[str, float]]:
         """Mean / max / count of :attr:`timings_ms` (summary.json ``mapping_ms``)."""
@@ -463,7 +489,7 @@ class Mapper:
     def reset(self) -> list[Keyframe]:
         """Tracking was lost: move the window's active points to the map and empty the
         window; return the keyframes that were in it."""
-        gone, self.window = self.window, []
+        gone, self.window, self.flagged = self.window, [], []
         for kf in gone:
             self.map_points.append(self._world(kf))
         return gone
