@@ -26,6 +26,7 @@ import numpy as np
 
 from flownorm_vo.backend.optimizer import WindowBA, apply_step, solve_step
 from flownorm_vo.backend.window import BASettings, build_window, linearize
+from flownorm_vo.config import MappingConfig
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.geometry.lie import se3_exp
 
@@ -95,7 +96,7 @@ def bench_kernels(F: int, n_points: int, repeat: int) -> None:
     totals, its = [], []
     for r in range(max(3, repeat // 3)):
         kfs = make_window(F, n_points, seed=r)
-        ba = WindowBA(SimpleNamespace(), K)
+        ba = WindowBA(MappingConfig(), K)
         t0 = time.perf_counter()
         res = ba.optimize(kfs)
         totals.append(time.perf_counter() - t0)
@@ -115,7 +116,7 @@ def bench_with_prior(F: int, n_points: int, repeat: int) -> None:
         totals, its, t_pts, n_pts = [], [], [], []
         for r in range(max(3, repeat // 3)):
             kfs = make_window(F + 1, per * (F + 1), seed=100 + r)
-            ba = WindowBA(SimpleNamespace(ba_fej=fej), K)
+            ba = WindowBA(MappingConfig(ba_fej=fej), K)
             ba.optimize(kfs)
             ba.marginalize_frame(kfs, kfs[0])
             window = kfs[1:]

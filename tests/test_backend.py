@@ -4,7 +4,6 @@ solve vs the dense system, optimizer convergence, outliers and the gauge."""
 from __future__ import annotations
 
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -28,6 +27,7 @@ from flownorm_vo.backend.window import (
     linearize,
     outlier_points,
 )
+from flownorm_vo.config import MappingConfig
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.geometry.lie import se3_exp
 from flownorm_vo.synth.plane import plane_keyframes
@@ -230,7 +230,7 @@ def test_window_ba_writes_back_and_drops_outliers() -> None:
     for kf in kfs[1:]:  # noisy inverse depths, three impossible points in keyframe 1
         kf.active.idepth = kf.active.idepth * 1.03
     kfs[1].active.idepth[:3] = 8.0  # far too close: photometrically inconsistent
-    cfg = SimpleNamespace(ba_affine_prior_a=1e6, ba_affine_prior_b=1e4)
+    cfg = MappingConfig(ba_affine_prior_a=1e6, ba_affine_prior_b=1e4)
     ba = WindowBA(cfg, K)
     n_before = sum(len(kf.active) for kf in kfs)
     res = ba.optimize(kfs)
@@ -256,7 +256,7 @@ def test_window_ba_pins_brightness_to_the_exposure_prior() -> None:
             kf.pyramid = Pyramid(np.ascontiguousarray(img, np.float32), K)
             kf.affine = drifted[f].copy()
             kf.affine_prior = true_aff[f].copy() if with_prior else None
-        ba = WindowBA(SimpleNamespace(), K)
+        ba = WindowBA(MappingConfig(), K)
         assert ba.affine_weights(kfs) == ((1e12, 1e8) if with_prior else (1e8, 1e5))
         ba.optimize(kfs)
         out[with_prior] = np.stack([kf.affine for kf in kfs])
@@ -296,12 +296,12 @@ def test_window_ba_reports_the_scale_change_it_makes() -> None:
     from flownorm_vo.backend.mapper import scale_drift_summary
 
     kfs = make_window(np.random.default_rng(12), F=3, n_per=40)
-    res = WindowBA(SimpleNamespace(), K).optimize(kfs)
+    res = WindowBA(MappingConfig(), K).optimize(kfs)
     assert res is not None and abs(res.depth_ratio - 1.0) < 0.01
     kfs = make_window(np.random.default_rng(12), F=3, n_per=40)
     for kf in kfs:  # the idepths of the window's points are at 80 %
         kf.active.idepth = kf.active.idepth * 0.8
-    res = WindowBA(SimpleNamespace(ba_iterations=20), K).optimize(kfs)
+    res = WindowBA(MappingConfig(ba_iterations=20), K).optimize(kfs)
     assert res is not None and res.depth_ratio < 0.9  # depths shrank back towards truth
     s = scale_drift_summary([(10, 1.0), (20, 0.5), (30, 1.5)])
     assert s["per_keyframe"][-1] == [30, 1.5, 0.75]

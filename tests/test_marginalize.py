@@ -3,7 +3,7 @@ gauge null space (FEJ keeps it, non-FEJ breaks it), the FEJ gradient, and the so
 
 from __future__ import annotations
 
-from types import SimpleNamespace
+import dataclasses
 
 import numpy as np
 import pytest
@@ -23,6 +23,7 @@ from flownorm_vo.backend.marginalize import (
 )
 from flownorm_vo.backend.optimizer import WindowBA, frame_system, solve_step
 from flownorm_vo.backend.window import build_window, linearize
+from flownorm_vo.config import MappingConfig
 from flownorm_vo.geometry.lie import se3_exp
 
 HUBER = 9.0
@@ -43,9 +44,10 @@ def _window(seed: int, F: int = 5, n_per: int = 25) -> list:
 
 
 def _ba(kfs: list, weight: float = 1.0, other: bool = True) -> WindowBA:
-    cfg = SimpleNamespace(ba_affine_prior_a=AFF_W[0], ba_affine_prior_b=AFF_W[1],
-                          ba_marg_weight=weight, ba_marg_other_residuals=other, ba_huber=HUBER)
+    cfg = MappingConfig(ba_affine_prior_a=AFF_W[0], ba_affine_prior_b=AFF_W[1],
+                        ba_marg_weight=weight, ba_huber=HUBER)
     ba = WindowBA(cfg, K)
+    ba.settings = dataclasses.replace(ba.settings, marg_other_residuals=other)
     for kf in kfs:  # as after a first BA: thresholds (no outliers here) and prior means
         ba.energy_th[kf.frame_index] = 1e9
         ba.aff_prior[kf.frame_index] = kf.affine + AFF_OFFSET
@@ -333,7 +335,7 @@ def test_reset_drops_the_prior_and_switches_gauge_back() -> None:
     ba.optimize(fresh)
     assert ba.prior.n_frames == 0
     # marginalisation switched off: nothing is folded
-    off = WindowBA(SimpleNamespace(ba_marginalize=False), K)
+    off = WindowBA(MappingConfig(ba_marginalize=False), K)
     off.energy_th = dict(ba.energy_th)
     assert not off.marginalize_frame(fresh, fresh[0])
 
@@ -360,7 +362,7 @@ def test_marginalisation_after_a_ba_reuses_its_problem(monkeypatch: pytest.Monke
 
     kfs = _window(20)
     kfs[2].active.idepth[:2] = 8.0  # outliers the BA drops: the cache must follow
-    cfg = SimpleNamespace(ba_affine_prior_a=AFF_W[0], ba_affine_prior_b=AFF_W[1])
+    cfg = MappingConfig(ba_affine_prior_a=AFF_W[0], ba_affine_prior_b=AFF_W[1])
     ba = WindowBA(cfg, K)
     assert ba.optimize(kfs).removed >= 2
     twin = WindowBA(cfg, K)

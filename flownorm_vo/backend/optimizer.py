@@ -60,6 +60,7 @@ from flownorm_vo.backend.window import (
     point_quality,
     write_back,
 )
+from flownorm_vo.config import MappingConfig
 from flownorm_vo.geometry.lie import se3_exp
 from flownorm_vo.interrupt import checkpoint, sigint_test_point
 
@@ -302,7 +303,7 @@ class WindowBA:
     (:meth:`marginalize_frame`, when ``settings.marginalize``).
     """
 
-    def __init__(self, cfg: Any, K: np.ndarray) -> None:
+    def __init__(self, cfg: MappingConfig, K: np.ndarray) -> None:
         from flownorm_vo.backend.warmup import wait_for_backend_warmup
 
         wait_for_backend_warmup()  # a first run: the helper compiles our kernels meanwhile

@@ -29,7 +29,7 @@ def exercise_backend(cfg: Any) -> None:
     from flownorm_vo.backend.optimizer import WindowBA
 
     frames, K = synthetic_window()
-    ba = WindowBA(cfg, K)
+    ba = WindowBA(cfg.mapping, K)
     ba.optimize(frames)
     m = cfg.mapping
     if m.ba_marginalize and m.ba_marginalize_points:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from flownorm_vo.backend.linearize import PAIR_IN, PAIR_NONE, PAIR_OUTLIER, linearize_window
+from flownorm_vo.config import MappingConfig
 from flownorm_vo.frontend.pattern import GRADIENT_WEIGHT_C, PATTERN, host_pattern
 from flownorm_vo.state import ActivePoints
 
@@ -28,9 +29,10 @@ INITIAL_ENERGY_TH = 8.0 * 8.0 * 8.0
 
 @dataclass
 class BASettings:
-    """Window BA settings; ``from_config`` reads them off the ``mapping`` config (getattr).
+    """Window BA settings; ``from_config`` reads them off the ``mapping`` config.
 
-    Proposed ``MappingConfig`` keys (same names): ``bundle_adjustment`` (bool),
+    ``MappingConfig`` keys (the names below; ``ba_marg_other_residuals`` and ``ba_gauge``
+    are settings only, for tests and ablations): ``bundle_adjustment`` (bool),
     ``ba_iterations`` (DSO maxOptIterations 6), ``ba_huber`` (9), ``ba_affine_prior_a`` /
     ``ba_affine_prior_b`` (weights pulling (A, B) to their tracked values),
     ``ba_exposure_prior_a`` / ``ba_exposure_prior_b`` (used instead when every keyframe of
@@ -81,28 +83,17 @@ class BASettings:
         return self.gauge
 
     @classmethod
-    def from_config(cls, cfg: Any) -> BASettings:
-        d = cls()
+    def from_config(cls, cfg: MappingConfig) -> BASettings:
+        """The BA's settings from the ``mapping`` section (keys ``bundle_adjustment``,
+        ``ba_*``)."""
         return cls(
-            enabled=bool(getattr(cfg, "bundle_adjustment", d.enabled)),
-            iterations=int(getattr(cfg, "ba_iterations", d.iterations)),
-            huber=float(getattr(cfg, "ba_huber", d.huber)),
-            affine_prior_a=float(getattr(cfg, "ba_affine_prior_a", d.affine_prior_a)),
-            affine_prior_b=float(getattr(cfg, "ba_affine_prior_b", d.affine_prior_b)),
-            exposure_prior_a=float(getattr(cfg, "ba_exposure_prior_a", d.exposure_prior_a)),
-            exposure_prior_b=float(getattr(cfg, "ba_exposure_prior_b", d.exposure_prior_b)),
-            min_good=int(getattr(cfg, "ba_min_good", d.min_good)),
-            lambda_init=float(getattr(cfg, "ba_lambda", d.lambda_init)),
-            marginalize=bool(getattr(cfg, "ba_marginalize", d.marginalize)),
-            marg_weight=float(getattr(cfg, "ba_marg_weight", d.marg_weight)),
-            marg_other_residuals=bool(getattr(cfg, "ba_marg_other_residuals",
-                                              d.marg_other_residuals)),
-            gauge=str(getattr(cfg, "ba_gauge", d.gauge)),
-            marginalize_points=bool(getattr(cfg, "ba_marginalize_points",
-                                            d.marginalize_points)),
-            marg_min_res=int(getattr(cfg, "ba_marg_min_res", d.marg_min_res)),
-            marg_min_idepth_h=float(getattr(cfg, "ba_marg_min_idepth_h", d.marg_min_idepth_h)),
-            fej=bool(getattr(cfg, "ba_fej", d.fej)),
+            enabled=cfg.bundle_adjustment, iterations=cfg.ba_iterations, huber=cfg.ba_huber,
+            affine_prior_a=cfg.ba_affine_prior_a, affine_prior_b=cfg.ba_affine_prior_b,
+            exposure_prior_a=cfg.ba_exposure_prior_a, exposure_prior_b=cfg.ba_exposure_prior_b,
+            min_good=cfg.ba_min_good, lambda_init=cfg.ba_lambda,
+            marginalize=cfg.ba_marginalize, marg_weight=cfg.ba_marg_weight,
+            marginalize_points=cfg.ba_marginalize_points, marg_min_res=cfg.ba_marg_min_res,
+            marg_min_idepth_h=cfg.ba_marg_min_idepth_h, fej=cfg.ba_fej,
         )
 
 
