@@ -81,10 +81,10 @@ class Recorder:
                                            a.idepth[n0:].copy()))
             return n
 
-        def rec_optimize() -> None:
+        def rec_optimize(iterations: int | None = None) -> None:
             med = [np.median(kf.active.idepth) for kf in mapper.window if len(kf.active)]
             t0 = time.perf_counter()
-            optimize()
+            optimize(iterations)
             dt = time.perf_counter() - t0
             med2 = [np.median(kf.active.idepth) for kf in mapper.window if len(kf.active)]
             last = getattr(mapper.ba, "last", None)

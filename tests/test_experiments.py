@@ -354,6 +354,28 @@ def test_pairs_report_without_spec_names_the_missing_file(tmp_path: Path) -> Non
 # the fake-binary tests of dso-cpp are in tests/test_dso_cpp.py
 
 
+def test_dso_cpp_runs_stay_cached_when_our_settings_change(tmp_path: Path) -> None:
+    # the original DSO reads only the dataset and evaluation sections: a change of our
+    # mapping settings re-runs ours, not it; a change of the evaluation re-runs both
+    def hashes(*over: str) -> dict[str, str]:
+        p = _write(tmp_path / "s.yaml", f"""\
+            datasets: [{{path: {tmp_path}}}]
+            methods: [dso-cpp, dso]
+            skips: [1]
+            dso_cpp: {{binary: {tmp_path / 'nope'}}}
+            """)
+        loaded = load_spec(p, list(over))
+        tasks = expand_grid(loaded, prepare_datasets(loaded, tmp_path / "o"), tmp_path / "o")
+        return {t.method: t.run_hash for t in tasks}
+
+    base = hashes()
+    mapping = hashes("config.mapping.ba_iterations=3")
+    assert mapping["dso-cpp"] == base["dso-cpp"] and mapping["dso"] != base["dso"]
+    ev = hashes("config.evaluation.segment_fraction=0.3")
+    assert ev["dso-cpp"] != base["dso-cpp"] and ev["dso"] != base["dso"]
+    assert hashes("config.dataset.start=5")["dso-cpp"] != base["dso-cpp"]
+
+
 def test_dso_cpp_missing_binary(tmp_path: Path) -> None:
     from flownorm_vo.experiments.dso_cpp import run_dso_cpp
 

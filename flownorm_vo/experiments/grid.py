@@ -156,10 +156,14 @@ def method_flow_pairs(loaded: LoadedSpec) -> list[tuple[str, str]]:
     return pairs
 
 
-def _result_relevant(vo: dict[str, Any]) -> dict[str, Any]:
-    """The VO config without keys that cannot change a result (output, read-ahead)."""
+def _result_relevant(vo: dict[str, Any], method: str) -> dict[str, Any]:
+    """The VO config without keys that cannot change a result (output, read-ahead). The
+    original DSO (``dso-cpp``) reads only the dataset and evaluation sections, so its runs
+    stay valid (cached) when our VO's settings change."""
     out = {k: v for k, v in vo.items() if k != "output"}
     out["dataset"] = {k: v for k, v in vo["dataset"].items() if k != "prefetch"}
+    if method == "dso-cpp":
+        out = {k: out[k] for k in ("dataset", "evaluation") if k in out}
     return out
 
 
@@ -186,7 +190,7 @@ def expand_grid(loaded: LoadedSpec, datasets: list[PreparedDataset], out_root: s
                         vo["output"]["save_points"] = False
                     vo["output"]["out_dir"] = ""
                     ident = {"dataset": ds.key, "method": method, "flow": flow, "skip": skip,
-                             "rep": rep, "vo": _result_relevant(vo),
+                             "rep": rep, "vo": _result_relevant(vo, method),
                              "dso_cpp": dso_cpp if method == "dso-cpp" else None}
                     run_hash = stable_hash(ident)
                     run_id = (f"{_slug(ds.name)}__{method}__{flow}__k{skip:02d}__r{rep}"
