@@ -17,6 +17,7 @@ from flownorm_vo.backend.optimizer import (
     optimize_problem,
     scale_null_vector,
     solve_step,
+    step_is_small,
 )
 from flownorm_vo.backend.schur import point_columns, schur_complement
 from flownorm_vo.backend.window import (
@@ -223,6 +224,45 @@ def test_optimizer_recovers_perturbed_window() -> None:
     assert rot1 < 0.2 * rot0, (rot0, rot1)
     assert derr1 < 0.2 * derr0, (derr0, derr1)
     np.testing.assert_array_equal(prob.T_cw[0], T_true[0])  # anchor fixed
+
+
+def test_step_test_is_dso_s_thresholds_on_the_scaled_state() -> None:
+    x = np.zeros(2 * NF)
+    rho = np.full(10, 0.5)
+    assert not step_is_small(x, rho, 0.0)  # off
+    assert step_is_small(x, rho, 1.2)
+    for i, limit in ((6, 6e-3), (7, 6e-2), (3, 6e-5)):  # a, b, a rotation component
+        for f, ok in ((0.9, True), (1.1, False)):
+            y = x.copy()
+            y[i] = y[NF + i] = f * limit
+            assert step_is_small(y, rho, 1.2) is ok, (i, f)
+    y = x.copy()
+    y[0] = y[NF] = 1e-4  # translation × mean inverse depth: 5e-5 > 3e-5, 1e-4 · 0.2 below
+    assert not step_is_small(y, rho, 1.2) and step_is_small(y, np.full(10, 0.2), 1.2)
+    assert step_is_small(y, rho, 2.4)  # the factor scales every threshold
+
+
+def test_step_stop_ends_the_ba_early_at_the_same_optimum() -> None:
+    def run(stop: float) -> tuple[int, np.ndarray]:
+        rng = np.random.default_rng(8)
+        prob, _ = problem(8, F=4, n_per=60)
+        prob.aff[:] = 0.0
+        prob.aff_prior[:] = 0.0
+        for f in range(1, 4):
+            xi = np.concatenate([rng.normal(0, 0.004, 3), rng.normal(0, 0.004, 3)])
+            prob.T_cw[f] = se3_exp(xi) @ prob.T_cw[f]
+        prob.idepth *= rng.uniform(0.93, 1.07, prob.n_points)
+        settings = BASettings(iterations=30, affine_prior_a=1e6, affine_prior_b=1e4,
+                              step_stop=stop)
+        res, _ = optimize_problem(prob, settings)
+        return res.iterations, prob.T_cw
+
+    n_full, T_full = run(0.0)
+    n_stop, T_stop = run(1.2)
+    assert n_stop <= n_full
+    dt = max(float(np.linalg.norm(T_stop[f][:3, 3] - T_full[f][:3, 3])) for f in range(4))
+    assert dt < 1e-4, dt
+    assert run(1e4)[0] == 1  # thresholds × 10⁴: the first accepted step already passes
 
 
 def test_window_ba_writes_back_and_drops_outliers() -> None:

@@ -227,6 +227,25 @@ class OptimizeResult:
     depth_ratio: float = 1.0
 
 
+def step_is_small(x_F: np.ndarray, idepth: np.ndarray, factor: float) -> bool:
+    """DSO's convergence test (``doStepFromBackup``): the RMS over frames of the step's
+    brightness (a, b), rotation and translation × mean inverse depth below DSO's thresholds
+    × ``factor`` (``setting_thOptIterations``). DSO's thresholds are on its scaled state
+    (translation ×2, a ×0.1, b ×0.001 here): a 6e-3, b 0.06, rotation 6e-5 rad, translation
+    × mean inverse depth 3e-5, each × factor / 1.2."""
+    if factor <= 0 or x_F.size == 0:
+        return False
+    x = x_F.reshape(-1, NF)
+    k = factor / 1.2
+    rho = float(np.mean(np.abs(idepth))) if idepth.size else 1.0
+    return bool(
+        np.sqrt(np.mean(x[:, 6] ** 2)) < 6e-3 * k
+        and np.sqrt(np.mean(x[:, 7] ** 2)) < 6e-2 * k
+        and np.sqrt(np.mean(np.sum(x[:, 3:6] ** 2, 1))) < 6e-5 * k
+        and np.sqrt(np.mean(np.sum(x[:, 0:3] ** 2, 1))) * rho < 3e-5 * k
+    )
+
+
 def _rmse(lin: Linearization) -> float:
     n = int((lin.state == 3).sum())
     e = float(lin.energy[lin.state == 3].sum())
@@ -280,7 +299,7 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
             e_cur = e_trial
             accepted += 1
             lam *= 0.25
-            if rel < 1e-4:
+            if rel < 1e-4 or step_is_small(x_F, d, settings.step_stop):
                 break
         else:
             lam *= 10.0

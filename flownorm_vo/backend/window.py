@@ -38,7 +38,9 @@ class BASettings:
     ``ba_exposure_prior_a`` / ``ba_exposure_prior_b`` (used instead when every keyframe of
     the window has an exposure prior ``Keyframe.affine_prior`` — (log t/t₀, 0) — DSO's
     affineOptModeA/B 1e12 / 1e8 of photometric mode 0), ``ba_min_good``
-    (points with fewer IN residuals are dropped), ``ba_lambda`` (initial LM λ).
+    (points with fewer IN residuals are dropped), ``ba_lambda`` (initial LM λ),
+    ``ba_step_stop`` (stop once the accepted step is below DSO's thresholds times this factor,
+    DSO ``setting_thOptIterations`` = 1.2; 0: only the relative energy decrease stops).
 
     Marginalisation (:mod:`.marginalize`): ``ba_marginalize`` (bool, True: keyframes leaving
     fold into a FEJ prior), ``ba_marg_weight`` (0.25, DSO margWeightFac on the marginalised
@@ -66,6 +68,7 @@ class BASettings:
     exposure_prior_b: float = 1e8
     min_good: int = 1
     lambda_init: float = 1e-2
+    step_stop: float = 0.0
     scale_gauge: bool = True
     marginalize: bool = True
     marg_weight: float = 0.25
@@ -90,7 +93,7 @@ class BASettings:
             enabled=cfg.bundle_adjustment, iterations=cfg.ba_iterations, huber=cfg.ba_huber,
             affine_prior_a=cfg.ba_affine_prior_a, affine_prior_b=cfg.ba_affine_prior_b,
             exposure_prior_a=cfg.ba_exposure_prior_a, exposure_prior_b=cfg.ba_exposure_prior_b,
-            min_good=cfg.ba_min_good, lambda_init=cfg.ba_lambda,
+            min_good=cfg.ba_min_good, lambda_init=cfg.ba_lambda, step_stop=cfg.ba_step_stop,
             marginalize=cfg.ba_marginalize, marg_weight=cfg.ba_marg_weight,
             marginalize_points=cfg.ba_marginalize_points, marg_min_res=cfg.ba_marg_min_res,
             marg_min_idepth_h=cfg.ba_marg_min_idepth_h, fej=cfg.ba_fej,

@@ -129,8 +129,8 @@ def plane_keyframes(rng: np.random.Generator, K: np.ndarray, width: int, height:
                     n_frames: int = 3, n_per: int = 25, plane_z: float = 3.0,
                     margin: int = 20) -> list[SimpleNamespace]:
     """A keyframe window (``state.Keyframe``-like) on the world plane with true inverse
-    depths: frame 0 at the origin, the others perturbed (rotation σ 0.08, translation σ
-    0.02); ``n_per`` random points per keyframe ``margin`` px inside the image."""
+    depths: frame 0 at the origin, the others perturbed (se(3) translation part σ 0.08,
+    rotation σ 0.02 rad); ``n_per`` random points per keyframe ``margin`` px inside the image."""
     from flownorm_vo.frontend.pyramid import Pyramid
     from flownorm_vo.state import ActivePoints
 
