@@ -73,12 +73,11 @@ class System:
             raise ValueError(f"method {self.method!r} needs a flow source")
         self.realtime = cfg.system.mode == "realtime"
         self.sink = sinks or Sink()
-        self.mapper = Mapper(cfg.mapping, self.K, self.width, self.height, cfg.seed)
+        self.mapper = Mapper(cfg.mapping, self.K, self.width, self.height, cfg.seed,
+                             shared_cores=self.realtime)
         self.shells: list[FrameShell] = []
         self.keyframes_all: list[Keyframe] = []  # every keyframe ever made (poses refined by BA)
-        self.losses = 0
-        self.init_failures = 0
-        self.flow_late = 0
+        self.losses = self.init_failures = self.flow_late = 0
         self.visuals = False  # per-frame points/residuals/flow for a viewer (costs ~1 ms)
         budget = cfg.flow.budget_ms if self.realtime else 1e9
         self.worker: FlowWorker | NoFlow = (

@@ -77,6 +77,29 @@ def test_linearize_kernel_matches_numpy_twin(fej: bool) -> None:
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-6 * (np.abs(b).max() + 1))
 
 
+def test_parallel_kernel_equals_serial_one() -> None:
+    """``linearize_window_parallel`` (point blocks in numba's threads) gives the serial
+    kernel's outputs up to the order of the floating-point sums, and ``linearize`` falls
+    back to the serial kernel while another thread holds the parallel one."""
+    import flownorm_vo.backend.window as window_mod
+    from flownorm_vo.backend.linearize import linearize_window_parallel
+
+    prob, _ = problem(5, F=4, n_per=50)
+    prob.idepth *= np.random.default_rng(6).uniform(0.95, 1.05, prob.n_points)
+    args = (prob.u, prob.v, prob.idepth, prob.host, prob.color, prob.weight, prob.img3,
+            prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0, True, prob.T_cw)
+    ser = linearize_window(*args)
+    par = linearize_window_parallel(*args)
+    for a, b in zip(ser, par, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-9)
+    assert (ser[0] == PAIR_IN).sum() > 100  # the window has real residuals
+    lin_p = linearize(prob, 9.0, True, parallel=True)
+    np.testing.assert_allclose(lin_p.H_rel, ser[2], rtol=1e-10, atol=1e-9)
+    with window_mod._PARALLEL:  # another thread is in the parallel kernel
+        lin_s = linearize(prob, 9.0, True, parallel=True)
+    np.testing.assert_array_equal(lin_s.H_rel, ser[2])  # the serial kernel, bit for bit
+
+
 def test_outlier_threshold_marks_pairs() -> None:
     prob, _ = problem(1)
     prob.aff[:] = 0.0  # the images are rendered without a brightness change

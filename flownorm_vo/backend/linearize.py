@@ -43,7 +43,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from flownorm_vo.frontend.pattern import GRADIENT_WEIGHT_C, PATTERN
 from flownorm_vo.geometry.lie import se3_adjoint, se3_inverse
@@ -57,6 +57,7 @@ PAIR_IN = 3
 
 NPAT = 8
 NF = 8  # frame parameters: (v, ω, A, B)
+CHUNKS = 8  # point blocks of linearize_window_parallel (fixed: results independent of threads)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -86,55 +87,19 @@ def relative_pieces(T_cw: np.ndarray, aff: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def linearize_window(
-    pu: np.ndarray,
-    pv: np.ndarray,
-    idepth: np.ndarray,
-    host: np.ndarray,
-    color: np.ndarray,
-    weight: np.ndarray,
-    img3: np.ndarray,
-    T_cw: np.ndarray,
-    aff: np.ndarray,
-    energy_th: np.ndarray,
-    cam: np.ndarray,
-    huber: float,
-    with_jacobians: bool,
-    T_lin: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Residuals of all (point, target) pairs of the window, optionally linearised.
-
-    pu, pv, idepth: (N,) float64 host pixels and inverse depths; host: (N,) int64 slot;
-    color, weight: (N, 8) float64 host pattern intensities and gradient weights; img3:
-    (F, H, W, 3) float32; T_cw (F, 4, 4); aff (F, 2); energy_th (F,) per-frame thresholds.
-
-    ``T_lin`` (F, 4, 4): the poses at which the *geometric* Jacobians are evaluated
-    (first-estimate Jacobians, DSO's ``PRE_RTll_0``/``PRE_tTll_0``): the pose and inverse
-    depth columns use the projection through ``T_lin[t]·T_lin[h]⁻¹`` (with the current ρ),
-    the image gradient and the residual the current projection. ``T_lin = T_cw``: plain
-    Gauss–Newton. The host map that turns these columns into absolute host blocks must
-    then be built from ``T_lin`` too (``relative_pieces(T_lin, aff)``).
-
-    Returns ``(state (N, F) int8, energy (N, F), H_rel (F, F, 8, 8), b_rel (F, F, 8),
-    H_dd (N,), b_d (N,), H_fd (N, F, 8))``: per-pair state and counted energy; per ordered
-    pair (h, t) ``Σ J_relᵀ W J_rel`` and ``Σ J_relᵀ W r``; per point ``Σ W j_ρ²``,
-    ``Σ W j_ρ r``; per pair ``Σ J_relᵀ W j_ρ`` — only for IN pairs and only when
-    ``with_jacobians`` (else zeros).
-    """
-    n = pu.shape[0]
-    F = T_cw.shape[0]
+def _linearize_points(
+    p0: int, p1: int, pu: np.ndarray, pv: np.ndarray, idepth: np.ndarray, host: np.ndarray,
+    color: np.ndarray, weight: np.ndarray, img3: np.ndarray, T_rel: np.ndarray,
+    T_rl: np.ndarray, aff: np.ndarray, energy_th: np.ndarray, cam: np.ndarray, huber: float,
+    with_jacobians: bool, state: np.ndarray, energy: np.ndarray, H_rel: np.ndarray,
+    b_rel: np.ndarray, H_dd: np.ndarray, b_d: np.ndarray, H_fd: np.ndarray,
+) -> None:
+    """Points ``p0 … p1−1`` of :func:`linearize_window`: their pair states, energies and
+    per-point blocks, and their sums into ``H_rel`` / ``b_rel`` (added to what is there)."""
+    F = T_rel.shape[0]
     hgt = img3.shape[1]
     wid = img3.shape[2]
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
-    state = np.zeros((n, F), np.int8)
-    energy = np.zeros((n, F))
-    H_rel = np.zeros((F, F, NF, NF))
-    b_rel = np.zeros((F, F, NF))
-    H_dd = np.zeros(n)
-    b_d = np.zeros(n)
-    H_fd = np.zeros((n, F, NF))
-    T_rel, _ = relative_pieces(T_cw, aff)
-    T_rl, _ = relative_pieces(T_lin, aff)
     RKi = np.empty((3, 3))
     tt = np.empty(3)
     RKl = np.empty((3, 3))
@@ -144,7 +109,7 @@ def linearize_window(
     Jk = np.empty((NPAT, NF))
     jd = np.empty(NPAT)
     J = np.empty(NF)
-    for p in range(n):
+    for p in range(p0, p1):
         h = host[p]
         rho = idepth[p]
         for t in range(F):
@@ -246,10 +211,119 @@ def linearize_window(
                         H_rel[h, t, i, j] += wj * J[j]
                 H_dd[p] += W * jd[k] * jd[k]
                 b_d[p] += W * jd[k] * r
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def linearize_window(
+    pu: np.ndarray,
+    pv: np.ndarray,
+    idepth: np.ndarray,
+    host: np.ndarray,
+    color: np.ndarray,
+    weight: np.ndarray,
+    img3: np.ndarray,
+    T_cw: np.ndarray,
+    aff: np.ndarray,
+    energy_th: np.ndarray,
+    cam: np.ndarray,
+    huber: float,
+    with_jacobians: bool,
+    T_lin: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals of all (point, target) pairs of the window, optionally linearised.
+
+    pu, pv, idepth: (N,) float64 host pixels and inverse depths; host: (N,) int64 slot;
+    color, weight: (N, 8) float64 host pattern intensities and gradient weights; img3:
+    (F, H, W, 3) float32; T_cw (F, 4, 4); aff (F, 2); energy_th (F,) per-frame thresholds.
+
+    ``T_lin`` (F, 4, 4): the poses at which the *geometric* Jacobians are evaluated
+    (first-estimate Jacobians, DSO's ``PRE_RTll_0``/``PRE_tTll_0``): the pose and inverse
+    depth columns use the projection through ``T_lin[t]·T_lin[h]⁻¹`` (with the current ρ),
+    the image gradient and the residual the current projection. ``T_lin = T_cw``: plain
+    Gauss–Newton. The host map that turns these columns into absolute host blocks must
+    then be built from ``T_lin`` too (``relative_pieces(T_lin, aff)``).
+
+    Returns ``(state (N, F) int8, energy (N, F), H_rel (F, F, 8, 8), b_rel (F, F, 8),
+    H_dd (N,), b_d (N,), H_fd (N, F, 8))``: per-pair state and counted energy; per ordered
+    pair (h, t) ``Σ J_relᵀ W J_rel`` and ``Σ J_relᵀ W r``; per point ``Σ W j_ρ²``,
+    ``Σ W j_ρ r``; per pair ``Σ J_relᵀ W j_ρ`` — only for IN pairs and only when
+    ``with_jacobians`` (else zeros).
+    """
+    n = pu.shape[0]
+    F = T_cw.shape[0]
+    state = np.zeros((n, F), np.int8)
+    energy = np.zeros((n, F))
+    H_rel = np.zeros((F, F, NF, NF))
+    b_rel = np.zeros((F, F, NF))
+    H_dd = np.zeros(n)
+    b_d = np.zeros(n)
+    H_fd = np.zeros((n, F, NF))
+    T_rel, _ = relative_pieces(T_cw, aff)
+    T_rl, _ = relative_pieces(T_lin, aff)
+    _linearize_points(0, n, pu, pv, idepth, host, color, weight, img3, T_rel, T_rl, aff,
+                      energy_th, cam, huber, with_jacobians, state, energy, H_rel, b_rel,
+                      H_dd, b_d, H_fd)
     if with_jacobians:
-        for h in range(F):
-            for t in range(F):
-                for i in range(NF):
-                    for j in range(i):
-                        H_rel[h, t, i, j] = H_rel[h, t, j, i]
+        _symmetrize(H_rel)
     return state, energy, H_rel, b_rel, H_dd, b_d, H_fd
+
+
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+def linearize_window_parallel(
+    pu: np.ndarray,
+    pv: np.ndarray,
+    idepth: np.ndarray,
+    host: np.ndarray,
+    color: np.ndarray,
+    weight: np.ndarray,
+    img3: np.ndarray,
+    T_cw: np.ndarray,
+    aff: np.ndarray,
+    energy_th: np.ndarray,
+    cam: np.ndarray,
+    huber: float,
+    with_jacobians: bool,
+    T_lin: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`linearize_window` over :data:`CHUNKS` blocks of points in numba's threads.
+
+    Each block sums into its own ``H_rel`` / ``b_rel``; the blocks are added in a fixed
+    order, so the result does not depend on the number of threads (it differs from the
+    serial kernel's only by the order of the floating-point sums). Not re-entrant across
+    Python threads (numba's workqueue layer): :func:`.window.linearize` takes it only
+    when no other thread is in it.
+    """
+    n = pu.shape[0]
+    F = T_cw.shape[0]
+    state = np.zeros((n, F), np.int8)
+    energy = np.zeros((n, F))
+    H_part = np.zeros((CHUNKS, F, F, NF, NF))
+    b_part = np.zeros((CHUNKS, F, F, NF))
+    H_dd = np.zeros(n)
+    b_d = np.zeros(n)
+    H_fd = np.zeros((n, F, NF))
+    T_rel, _ = relative_pieces(T_cw, aff)
+    T_rl, _ = relative_pieces(T_lin, aff)
+    for c in prange(CHUNKS):
+        _linearize_points(c * n // CHUNKS, (c + 1) * n // CHUNKS, pu, pv, idepth, host, color,
+                          weight, img3, T_rel, T_rl, aff, energy_th, cam, huber,
+                          with_jacobians, state, energy, H_part[c], b_part[c], H_dd, b_d, H_fd)
+    H_rel = np.zeros((F, F, NF, NF))
+    b_rel = np.zeros((F, F, NF))
+    for c in range(CHUNKS):
+        H_rel += H_part[c]
+        b_rel += b_part[c]
+    if with_jacobians:
+        _symmetrize(H_rel)
+    return state, energy, H_rel, b_rel, H_dd, b_d, H_fd
+
+
+@njit(cache=True, nogil=True)
+def _symmetrize(H_rel: np.ndarray) -> None:
+    """Fill the lower triangle of every 8×8 pair block from its upper one."""
+    F = H_rel.shape[0]
+    for h in range(F):
+        for t in range(F):
+            for i in range(NF):
+                for j in range(i):
+                    H_rel[h, t, i, j] = H_rel[h, t, j, i]

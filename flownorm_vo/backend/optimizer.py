@@ -260,7 +260,8 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
     window's frames (its energy counts in the energies reported and compared)."""
     prior = (settings.affine_prior_a, settings.affine_prior_b)
     if lin is None:
-        lin = linearize(prob, settings.huber, True, affine_prior=prior)
+        lin = linearize(prob, settings.huber, True, affine_prior=prior,
+                        parallel=settings.parallel)
     has_prior = marg_prior is not None and marg_prior.slots.size > 0
     gauge = settings.gauge_mode(has_prior)
     mp = marg_prior if has_prior else None
@@ -287,7 +288,8 @@ def optimize_problem(prob: WindowProblem, settings: BASettings,
         T, aff, d = apply_step(prob, x_F, x_d)
         t1 = time.perf_counter()
         sigint_test_point("kernel")
-        trial = linearize(prob, settings.huber, True, T, aff, d, affine_prior=prior)
+        trial = linearize(prob, settings.huber, True, T, aff, d, affine_prior=prior,
+                          parallel=settings.parallel)
         t2 = time.perf_counter()
         t_solve += t1 - t0
         t_lin += t2 - t1
@@ -443,7 +445,7 @@ class WindowBA:
         prob, kept = build_window(proxies, self.K, th, aff_prior)
         if s.fej and self.prior.n_frames:
             prob.T_fej = fej_poses(self.prior, ids)
-        lin = linearize(prob, s.huber, True)
+        lin = linearize(prob, s.huber, True, parallel=s.parallel)
         n_in, _ = point_quality(lin)
         inlier = (n_in >= s.marg_min_res) & (lin.H_dd > s.marg_min_idepth_h)
         if inlier.any():
@@ -484,13 +486,15 @@ class WindowBA:
                 term = PriorTerm.for_window(self.prior, ids)
                 if s.fej:  # live residuals of prior frames: Jacobians at x0
                     prob.T_fej = fej_poses(self.prior, ids)
-        lin = linearize(prob, s.huber, True, affine_prior=(s.affine_prior_a, s.affine_prior_b))
+        lin = linearize(prob, s.huber, True, affine_prior=(s.affine_prior_a, s.affine_prior_b),
+                        parallel=s.parallel)
         if fresh:
             for f in fresh:
                 prob.energy_th[f] = frame_energy_threshold(lin, f)
                 self.energy_th[window[f].frame_index] = float(prob.energy_th[f])
             lin = linearize(prob, s.huber, True,
-                            affine_prior=(s.affine_prior_a, s.affine_prior_b))
+                            affine_prior=(s.affine_prior_a, s.affine_prior_b),
+                            parallel=s.parallel)
         d_before = prob.idepth.copy()
         res, lin = optimize_problem(prob, s, lin, term)
         drop = outlier_points(lin, prob.idepth, s.min_good)

@@ -13,12 +13,19 @@ Convention:
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from flownorm_vo.backend.linearize import PAIR_IN, PAIR_NONE, PAIR_OUTLIER, linearize_window
+from flownorm_vo.backend.linearize import (
+    PAIR_IN,
+    PAIR_NONE,
+    PAIR_OUTLIER,
+    linearize_window,
+    linearize_window_parallel,
+)
 from flownorm_vo.config import MappingConfig
 from flownorm_vo.frontend.pattern import GRADIENT_WEIGHT_C, PATTERN, host_pattern
 from flownorm_vo.state import ActivePoints
@@ -69,6 +76,7 @@ class BASettings:
     min_good: int = 1
     lambda_init: float = 1e-2
     step_stop: float = 0.0
+    parallel: bool = False
     scale_gauge: bool = True
     marginalize: bool = True
     marg_weight: float = 0.25
@@ -94,6 +102,7 @@ class BASettings:
             affine_prior_a=cfg.ba_affine_prior_a, affine_prior_b=cfg.ba_affine_prior_b,
             exposure_prior_a=cfg.ba_exposure_prior_a, exposure_prior_b=cfg.ba_exposure_prior_b,
             min_good=cfg.ba_min_good, lambda_init=cfg.ba_lambda, step_stop=cfg.ba_step_stop,
+            parallel=cfg.ba_parallel,
             marginalize=cfg.ba_marginalize, marg_weight=cfg.ba_marg_weight,
             marginalize_points=cfg.ba_marginalize_points, marg_min_res=cfg.ba_marg_min_res,
             marg_min_idepth_h=cfg.ba_marg_min_idepth_h, fej=cfg.ba_fej,
@@ -233,6 +242,11 @@ class Linearization:
     T_lin: np.ndarray | None = None
 
 
+#: one Python thread at a time in the parallel kernel (numba's workqueue layer is not
+#: re-entrant); a second one takes the serial kernel
+_PARALLEL = threading.Lock()
+
+
 def linearize(
     prob: WindowProblem,
     huber: float,
@@ -241,9 +255,12 @@ def linearize(
     aff: np.ndarray | None = None,
     idepth: np.ndarray | None = None,
     affine_prior: tuple[float, float] = (0.0, 0.0),
+    parallel: bool = False,
 ) -> Linearization:
     """Residuals (and normal-equation pieces) at the given or the problem's state, the
     Jacobians at :func:`lin_poses` (first estimates of the frames in ``prob.T_fej``).
+    ``parallel``: in numba's threads (``linearize_window_parallel``) unless another Python
+    thread is in that kernel already (then the serial one).
 
     ``total_energy`` = Σ pair energies (OOB and outlier pairs at their threshold) + affine
     prior ``Σ_f w_A (A_f − A°_f)² + w_B (B_f − B°_f)²``.
@@ -252,9 +269,15 @@ def linearize(
     aff = prob.aff if aff is None else aff
     idepth = prob.idepth if idepth is None else idepth
     T_lin = lin_poses(prob, T_cw)
-    out = linearize_window(prob.u, prob.v, idepth, prob.host, prob.color, prob.weight,
-                           prob.img3, T_cw, aff, prob.energy_th, prob.cam, huber,
-                           with_jacobians, T_lin)
+    args = (prob.u, prob.v, idepth, prob.host, prob.color, prob.weight, prob.img3, T_cw, aff,
+            prob.energy_th, prob.cam, huber, with_jacobians, T_lin)
+    if parallel and _PARALLEL.acquire(blocking=False):
+        try:
+            out = linearize_window_parallel(*args)
+        finally:
+            _PARALLEL.release()
+    else:
+        out = linearize_window(*args)
     state, energy = out[0], out[1]
     e = float(energy[state != PAIR_NONE].sum())
     da = aff - prob.aff_prior
