@@ -1,7 +1,8 @@
 """Speed and accuracy beside the original DSO on the same rendered 640×480 sequences (#16).
 
     python scripts/bench_vs_dso.py --dso /path/to/dso_dataset [SEQUENCE ...]
-        [--render 3] [--rounds 1] [--runs dso-cpp dso flownorm flownorm-rt] [--out DIR]
+        [--render 3] [--rounds 1] [--runs dso-cpp dso flownorm flownorm-rt dso-mt
+        flownorm-mt] [--out DIR]
 
 Without SEQUENCE folders the first ``--render`` sequences of
 configs/experiments/precision_sweep.yaml are rendered (cached in OUT/datasets). Per sequence
@@ -58,9 +59,11 @@ from flownorm_vo.trajectory import read_tum
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "configs" / "experiments" / "precision_sweep.yaml"
-RUNS = ("dso-cpp", "dso", "flownorm", "flownorm-rt")
+RUNS = ("dso-cpp", "dso", "flownorm", "flownorm-rt", "dso-mt", "flownorm-mt")
 LABELS = {"dso-cpp": "DSO C++", "dso": "ours dso", "flownorm": "ours flownorm",
-          "flownorm-rt": "ours flownorm realtime"}
+          "flownorm-rt": "ours flownorm realtime", "dso-mt": "ours dso, BA on all cores",
+          "flownorm-mt": "ours flownorm, BA on all cores"}
+DEFAULT_RUNS = ("dso-cpp", "dso", "flownorm", "flownorm-rt")
 
 
 def _n_images(seq: Path) -> int:
@@ -90,10 +93,13 @@ def run_dso(binary: Path, seq: Path, out: Path, timeout_s: float) -> dict[str, A
 
 def run_ours(method: str, seq: Path, out: Path, timeout_s: float,
              extra: list[str] | None = None) -> dict[str, Any]:
-    """One flownorm-vo run in a child process (the CLI), scored by its own summary.json."""
+    """One flownorm-vo run in a child process (the CLI), scored by its own summary.json.
+    ``METHOD-rt``: real-time mode; ``METHOD-mt``: the BA linearised on all cores."""
     realtime = method.endswith("-rt")
-    sets = [f"method={method.removesuffix('-rt')}",
-            f"system.mode={'realtime' if realtime else 'deterministic'}", *(extra or [])]
+    parallel = method.endswith("-mt")
+    sets = [f"method={method.removesuffix('-rt').removesuffix('-mt')}",
+            f"system.mode={'realtime' if realtime else 'deterministic'}",
+            f"mapping.ba_parallel={'true' if parallel else 'false'}", *(extra or [])]
     args = [sys.executable, "-m", "flownorm_vo.cli", "run", str(seq), "--out", str(out),
             "--no-progress", *[a for s in sets for a in ("--set", s)]]
     out.mkdir(parents=True, exist_ok=True)
@@ -134,7 +140,8 @@ def main() -> None:
     ap.add_argument("--render", type=int, default=3,
                     help="without SEQUENCE: render this many sequences of the precision sweep")
     ap.add_argument("--rounds", type=int, default=1)
-    ap.add_argument("--runs", nargs="+", default=list(RUNS), choices=RUNS)
+    ap.add_argument("--runs", nargs="+", default=list(DEFAULT_RUNS), choices=RUNS,
+                    help="-mt: deterministic with mapping.ba_parallel=true")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: temp)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
     ap.add_argument("--json", type=Path, help="also write every run's numbers here")
