@@ -327,6 +327,8 @@ FIELD_HELP: dict[str, str] = {
     "tracker.max_affine_a": "a trial fails when |a| exceeds this",
     "tracker.max_affine_b": "a trial fails when |b| exceeds this (intensity units)",
     "tracker.flownorm_levels": "FlowNorm weights this many coarsest levels when a flow is given",
+    "tracker.flownorm_fallback": "when FlowNorm's trial ladder ends above retrack_threshold, "
+    "run it again without the flow and keep the lower level-0 RMSE",
     "tracker.point_margin": "reference points keep at least this distance (px) from the level "
     "border",
     "initializer.method": "flow (two-view geometry from optical flow, then photometric "

@@ -190,6 +190,36 @@ def test_flownorm_converges_where_plain_fails(scene) -> None:
     assert off.success == plain.success and not off.flownorm_used
 
 
+def test_flownorm_fallback_runs_the_plain_ladder_and_keeps_the_better_fit(scene) -> None:
+    # when FlowNorm's ladder ends above retrack_threshold × the reference RMSE, the plain
+    # ladder runs too and the lower level-0 RMSE wins (p1-slowturn at skip 4: FlowNorm
+    # picked a 9.2 fit where the plain ladder had 5.2, docs/precision.md)
+    T = pose((0.01, 0.0, 0.0), (0.0, 0.3, 0.0))
+    Q = target(scene, T)
+    tries = [(np.eye(4), ZERO_AFF)]
+    plain = make_tracker(scene).track(Q, tries)
+    flow = OracleFlow(K640, PLANE_N, PLANE_D, T, sigma=1.0, bias=(1.0, 0.0))
+    tiny = 0.01 * plain.rmse[0]  # a reference no fit reaches: the fallback always runs
+    fn = make_tracker(scene, TrackerConfig(flownorm_fallback=False)).track(
+        Q, tries, flow=flow, reference_rmse=tiny)
+    both = make_tracker(scene).track(Q, tries, flow=flow, reference_rmse=tiny)
+    assert fn.flownorm_used and fn.trials_run == 1
+    assert both.trials_run == 2
+    assert both.rmse[0] == pytest.approx(min(fn.rmse[0], plain.rmse[0]), rel=1e-9)
+    assert both.flownorm_used == (fn.rmse[0] <= plain.rmse[0])
+    # where only FlowNorm converges (40 px, as above) its fit is kept
+    T2 = pose((0.2, 0.06, 0.0), (0.0, 0.0, 0.0))
+    Q2 = target(scene, T2)
+    flow2 = OracleFlow(K640, PLANE_N, PLANE_D, T2, sigma=1.0, bias=(2.0, -1.5))
+    wide = make_tracker(scene).track(Q2, tries, flow=flow2, reference_rmse=0.01)
+    assert wide.success and wide.flownorm_used and wide.trials_run == 2
+    et, er = pose_error(wide.T_target_host, T2)
+    assert et < 0.002 and er < 0.1
+    # a good enough FlowNorm fit: no second ladder
+    ok = make_tracker(scene).track(Q, tries, flow=flow, reference_rmse=10 * plain.rmse[0])
+    assert ok.flownorm_used and ok.trials_run == 1
+
+
 def test_config_validation() -> None:
     with pytest.raises(ConfigError, match="huber_threshold"):
         TrackerConfig(huber_threshold=-1.0)

@@ -67,6 +67,9 @@ class TrackerConfig:
     max_affine_a: float = 1.2  # |α| above this fails the try
     max_affine_b: float = 200.0  # |β| above this fails the try
     flownorm_levels: int = 2  # FlowNorm on this many coarsest levels when a flow is given
+    # FlowNorm's ladder ended above retrack_threshold: also run it without the flow, keep
+    # the lower level-0 RMSE (docs/precision.md, "FlowNorm's fallback")
+    flownorm_fallback: bool = True
     point_margin: int = 2  # reference points keep this distance from the level border
     # Feature-metric alignment (frontend/feature_tracker.py, docs/featuremetric.md).
     alignment: str = field(default="photometric", metadata={
@@ -304,29 +307,11 @@ class CoarseTracker:
         assert stats0 is not None
         return _Try(True, T, aff, rmse, iterations, repeats, self._final_stats(target, T, stats0))
 
-    def track(
-        self,
-        target: Pyramid,
-        initial_poses: Sequence[tuple[np.ndarray, Sequence[float] | np.ndarray]],
-        flow: FlowPositions | None = None,
-        reference_rmse: float | None = None,
-    ) -> TrackResult:
-        """Align ``target`` to the reference from each trial ``(T_target_host, (α, β))`` in turn.
-
-        A try becomes the best when it succeeds with a finite level-0 RMSE below every earlier
-        one; ``achieved_rmse`` collects the per-level minima, and later tries abort at a level
-        whose RMSE exceeds ``abort_factor`` times it. Trying stops once
-        ``achieved_rmse[0] < reference_rmse · retrack_threshold`` (``None``: run every try;
-        DSO starts with 100). With ``flow``, FlowNorm acts on the ``flownorm_levels`` coarsest
-        levels. Convention: poses are T_target_host, affine is host → target.
-        """
-        if self.host is None:
-            raise RuntimeError("CoarseTracker.track called before set_reference")
-        if target.n_levels != self.host.n_levels or target.size(0) != self.host.size(0):
-            raise ValueError("target pyramid must match the reference pyramid's size and levels")
-        if len(initial_poses) == 0:
-            raise ValueError("initial_poses must hold at least one (T_target_host, affine)")
-        flow_uv, sigma = self._flow_inputs(flow)
+    def _ladder(self, target: Pyramid,
+                initial_poses: Sequence[tuple[np.ndarray, Sequence[float] | np.ndarray]],
+                flow_uv: list[np.ndarray | None], sigma: list[float],
+                reference_rmse: float | None) -> tuple[_Try | None, int, np.ndarray, int]:
+        """The trial ladder: ``(best try, its index, achieved RMSE per level, tries run)``."""
         n_levels = target.n_levels
         achieved = np.full(n_levels, np.nan)
         best: _Try | None = None
@@ -345,7 +330,47 @@ class CoarseTracker:
             if (best is not None and reference_rmse is not None
                     and achieved[0] < reference_rmse * self.config.retrack_threshold):
                 break
+        return best, best_index, achieved, trials_run
+
+    def track(
+        self,
+        target: Pyramid,
+        initial_poses: Sequence[tuple[np.ndarray, Sequence[float] | np.ndarray]],
+        flow: FlowPositions | None = None,
+        reference_rmse: float | None = None,
+    ) -> TrackResult:
+        """Align ``target`` to the reference from each trial ``(T_target_host, (α, β))`` in turn.
+
+        A try becomes the best when it succeeds with a finite level-0 RMSE below every earlier
+        one; ``achieved_rmse`` collects the per-level minima, and later tries abort at a level
+        whose RMSE exceeds ``abort_factor`` times it. Trying stops once
+        ``achieved_rmse[0] < reference_rmse · retrack_threshold`` (``None``: run every try;
+        DSO starts with 100). With ``flow``, FlowNorm acts on the ``flownorm_levels`` coarsest
+        levels; with ``flownorm_fallback``, when FlowNorm's ladder ends without reaching
+        ``reference_rmse · retrack_threshold``, the ladder runs again without the flow and
+        the lower level-0 RMSE wins (``flownorm_used`` is then False). Convention: poses
+        are T_target_host, affine is host → target.
+        """
+        if self.host is None:
+            raise RuntimeError("CoarseTracker.track called before set_reference")
+        if target.n_levels != self.host.n_levels or target.size(0) != self.host.size(0):
+            raise ValueError("target pyramid must match the reference pyramid's size and levels")
+        if len(initial_poses) == 0:
+            raise ValueError("initial_poses must hold at least one (T_target_host, affine)")
+        flow_uv, sigma = self._flow_inputs(flow)
+        n_levels = target.n_levels
+        best, best_index, achieved, trials_run = self._ladder(
+            target, initial_poses, flow_uv, sigma, reference_rmse)
         flownorm_used = any(f is not None for f in flow_uv)
+        if (flownorm_used and self.config.flownorm_fallback and reference_rmse is not None
+                and not achieved[0] < reference_rmse * self.config.retrack_threshold):
+            # FlowNorm did not reach a good fit: DSO's plain ladder too, the better fit wins
+            plain = self._ladder(target, initial_poses, [None] * n_levels, [0.0] * n_levels,
+                                 reference_rmse)
+            trials_run += plain[3]
+            if plain[0] is not None and (best is None or plain[0].rmse[0] < best.rmse[0]):
+                best, best_index, achieved = plain[0], plain[1], plain[2]
+                flownorm_used = False
         if best is None or best.stats0 is None:
             T0, aff0 = initial_poses[0]
             return TrackResult(
