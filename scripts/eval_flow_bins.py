@@ -83,26 +83,18 @@ def rendered_pairs(skips: list[int], frames: int, seed: int
                    ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                    MotionPrior]]:
     """(name, host, target, flow on 320×240, valid, prior) of a rendered sequence."""
+    from flownorm_vo.geometry.camera import scale_intrinsics
     from flownorm_vo.synth.config import load_preset
     from flownorm_vo.synth.flow import flow_from_depth
-    from flownorm_vo.synth.sequence import render_frame, setup_sequence
+    from flownorm_vo.synth.sequence import FrameCache, setup_sequence
 
     cfg = load_preset("handheld_room")
     setup = setup_sequence(cfg, frames=frames, seed=seed)
-    K, T_wc = setup.K, setup.T_world_cam
+    K = setup.K
     w0, h0 = cfg.camera.width, cfg.camera.height
-    sx, sy = GRID[0] / w0, GRID[1] / h0
-    Kg = np.array([[K[0, 0] * sx, 0, (K[0, 2] + 0.5) * sx - 0.5],
-                   [0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0, 0, 1]])
-    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-    def frame(i: int) -> tuple[np.ndarray, np.ndarray]:
-        if i not in cache:
-            cache[i] = render_frame(setup, cfg, i)
-        return cache[i]
-
-    def rel(a: int, b: int) -> np.ndarray:
-        return np.linalg.inv(T_wc[b]) @ T_wc[a]
+    Kg = scale_intrinsics(K, (w0, h0), GRID)
+    frame = FrameCache(setup, cfg)
+    rel = frame.T_b_a
 
     rng = np.random.default_rng(0)
     out = []

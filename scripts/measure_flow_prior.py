@@ -19,20 +19,13 @@ import numpy as np
 
 from flownorm_vo.flow.dis import DisFlowSource
 from flownorm_vo.flow.prior import MotionPrior
+from flownorm_vo.geometry.camera import scale_intrinsics
 from flownorm_vo.geometry.lie import so3_log
 from flownorm_vo.synth.config import load_preset
 from flownorm_vo.synth.flow import flow_from_depth
-from flownorm_vo.synth.sequence import render_frame, setup_sequence
+from flownorm_vo.synth.sequence import FrameCache, setup_sequence
 
 GRID = (320, 240)
-
-
-def _grid_K(K: np.ndarray, w0: int, h0: int) -> np.ndarray:
-    Kg = np.eye(3)
-    sx, sy = GRID[0] / w0, GRID[1] / h0
-    Kg[0, 0], Kg[1, 1] = K[0, 0] * sx, K[1, 1] * sy
-    Kg[0, 2], Kg[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
-    return Kg
 
 
 def main() -> None:
@@ -48,20 +41,13 @@ def main() -> None:
     cfg = load_preset(args.preset)
     cfg.camera.width, cfg.camera.height = args.width, args.height
     setup = setup_sequence(cfg, frames=args.frames, seed=args.seed)
-    K, T_wc, k = setup.K, setup.T_world_cam, args.skip
-    Kg = _grid_K(K, args.width, args.height)
+    K, k = setup.K, args.skip
+    Kg = scale_intrinsics(K, (args.width, args.height), GRID)
     plain = DisFlowSource(working_size=GRID)
     search = DisFlowSource(working_size=GRID, shift_search=True)
     rng = np.random.default_rng(0)
-    frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-    def frame(i: int) -> tuple[np.ndarray, np.ndarray]:
-        if i not in frames:
-            frames[i] = render_frame(setup, cfg, i)
-        return frames[i]
-
-    def rel(a: int, b: int) -> np.ndarray:
-        return np.linalg.inv(T_wc[b]) @ T_wc[a]  # T_b_a
+    frame = FrameCache(setup, cfg)
+    rel = frame.T_b_a
 
     rows = []
     print(f"skip {k}: EPE median / RMS in 320x240 px")

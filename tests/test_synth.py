@@ -352,3 +352,33 @@ def test_motion_blur_averages_sub_frames():
 
     assert grad(blurred) < 0.9 * grad(sharp)
     assert np.abs(blurred - sharp).mean() > 1.0
+
+
+def test_frame_cache_renders_each_frame_once_and_gives_relative_poses(monkeypatch):
+    import flownorm_vo.synth.sequence as seq_mod
+    from flownorm_vo.synth.sequence import FrameCache
+
+    cfg = load_preset("tiny")
+    setup = setup_sequence(cfg, frames=6)
+    calls = []
+    real = seq_mod.render_frame
+    monkeypatch.setattr(seq_mod, "render_frame",
+                        lambda s, c, k: calls.append(k) or real(s, c, k))
+    frames = FrameCache(setup, cfg)
+    img, _depth = frames(3)
+    again, _ = frames(3)
+    assert calls == [3] and again is img
+    np.testing.assert_array_equal(img, real(setup, cfg, 3)[0])
+    T = setup.T_world_cam
+    np.testing.assert_allclose(frames.T_b_a(1, 4), np.linalg.inv(T[4]) @ T[1])
+    np.testing.assert_allclose(frames.T_b_a(2, 2), np.eye(4), atol=1e-12)
+
+
+def test_scale_intrinsics_keeps_pixel_centres_as_the_pyramid_does():
+    from flownorm_vo.frontend.pyramid import Pyramid
+    from flownorm_vo.geometry.camera import scale_intrinsics
+
+    K = np.array([[480.0, 0.0, 319.5], [0.0, 470.0, 239.5], [0.0, 0.0, 1.0]])
+    half = scale_intrinsics(K, (640, 480), (320, 240))
+    np.testing.assert_allclose(half, Pyramid(np.zeros((480, 640), np.float32), K).K[1])
+    np.testing.assert_allclose(scale_intrinsics(half, (320, 240), (640, 480)), K)

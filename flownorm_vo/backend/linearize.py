@@ -251,13 +251,9 @@ def linearize_window(
     """
     n = pu.shape[0]
     F = T_cw.shape[0]
-    state = np.zeros((n, F), np.int8)
-    energy = np.zeros((n, F))
+    state, energy, H_dd, b_d, H_fd = _point_outputs(n, F)
     H_rel = np.zeros((F, F, NF, NF))
     b_rel = np.zeros((F, F, NF))
-    H_dd = np.zeros(n)
-    b_d = np.zeros(n)
-    H_fd = np.zeros((n, F, NF))
     T_rel, _ = relative_pieces(T_cw, aff)
     T_rl, _ = relative_pieces(T_lin, aff)
     _linearize_points(0, n, pu, pv, idepth, host, color, weight, img3, T_rel, T_rl, aff,
@@ -295,13 +291,9 @@ def linearize_window_parallel(
     """
     n = pu.shape[0]
     F = T_cw.shape[0]
-    state = np.zeros((n, F), np.int8)
-    energy = np.zeros((n, F))
+    state, energy, H_dd, b_d, H_fd = _point_outputs(n, F)
     H_part = np.zeros((CHUNKS, F, F, NF, NF))
     b_part = np.zeros((CHUNKS, F, F, NF))
-    H_dd = np.zeros(n)
-    b_d = np.zeros(n)
-    H_fd = np.zeros((n, F, NF))
     T_rel, _ = relative_pieces(T_cw, aff)
     T_rl, _ = relative_pieces(T_lin, aff)
     for c in prange(CHUNKS):
@@ -316,6 +308,14 @@ def linearize_window_parallel(
     if with_jacobians:
         _symmetrize(H_rel)
     return state, energy, H_rel, b_rel, H_dd, b_d, H_fd
+
+
+@njit(cache=True, nogil=True)
+def _point_outputs(n: int, F: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Zeroed per-pair and per-point outputs of the kernels: state, energy, H_dd, b_d, H_fd."""
+    return (np.zeros((n, F), np.int8), np.zeros((n, F)), np.zeros(n), np.zeros(n),
+            np.zeros((n, F, NF)))
 
 
 @njit(cache=True, nogil=True)

@@ -310,8 +310,10 @@ class CoarseTracker:
     def _ladder(self, target: Pyramid,
                 initial_poses: Sequence[tuple[np.ndarray, Sequence[float] | np.ndarray]],
                 flow_uv: list[np.ndarray | None], sigma: list[float],
-                reference_rmse: float | None) -> tuple[_Try | None, int, np.ndarray, int]:
-        """The trial ladder: ``(best try, its index, achieved RMSE per level, tries run)``."""
+                reference_rmse: float | None
+                ) -> tuple[_Try | None, int, np.ndarray, int, bool]:
+        """The trial ladder: ``(best try, its index, achieved RMSE per level, tries run,
+        good)``; ``good``: it stopped at a try below ``reference_rmse · retrack_threshold``."""
         n_levels = target.n_levels
         achieved = np.full(n_levels, np.nan)
         best: _Try | None = None
@@ -329,8 +331,8 @@ class CoarseTracker:
                         achieved[lvl] = tr.rmse[lvl]
             if (best is not None and reference_rmse is not None
                     and achieved[0] < reference_rmse * self.config.retrack_threshold):
-                break
-        return best, best_index, achieved, trials_run
+                return best, best_index, achieved, trials_run, True
+        return best, best_index, achieved, trials_run, False
 
     def track(
         self,
@@ -359,11 +361,11 @@ class CoarseTracker:
             raise ValueError("initial_poses must hold at least one (T_target_host, affine)")
         flow_uv, sigma = self._flow_inputs(flow)
         n_levels = target.n_levels
-        best, best_index, achieved, trials_run = self._ladder(
+        best, best_index, achieved, trials_run, good = self._ladder(
             target, initial_poses, flow_uv, sigma, reference_rmse)
         flownorm_used = any(f is not None for f in flow_uv)
-        if (flownorm_used and self.config.flownorm_fallback and reference_rmse is not None
-                and not achieved[0] < reference_rmse * self.config.retrack_threshold):
+        if flownorm_used and self.config.flownorm_fallback and reference_rmse is not None \
+                and not good:
             # FlowNorm did not reach a good fit: DSO's plain ladder too, the better fit wins
             plain = self._ladder(target, initial_poses, [None] * n_levels, [0.0] * n_levels,
                                  reference_rmse)

@@ -642,3 +642,15 @@ class Undistorter:
                         borderMode=cv2.BORDER_REPLICATE)
         out[~self.valid_mask] = 0.0
         return out
+
+
+def scale_intrinsics(K: np.ndarray, size: tuple[int, int], new_size: tuple[int, int]
+                     ) -> np.ndarray:
+    """K (3, 3) of the same camera at ``new_size`` (W, H) from ``size``, pixel centres kept
+    (``(c + 0.5)·s − 0.5``): the intrinsics on a resized image, e.g. DIS's working grid."""
+    sx, sy = new_size[0] / size[0], new_size[1] / size[1]
+    Ks = np.eye(3)
+    Ks[0, 0], Ks[1, 1] = K[0, 0] * sx, K[1, 1] * sy
+    Ks[0, 2], Ks[1, 2] = (K[0, 2] + 0.5) * sx - 0.5, (K[1, 2] + 0.5) * sy - 0.5
+    return Ks
+

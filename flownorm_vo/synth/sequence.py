@@ -140,6 +140,26 @@ def setup_sequence(config: SynthConfig, frames: int | None = None, seed: int | N
                          seed)
 
 
+class FrameCache:
+    """:func:`render_frame` memoised per frame index, and the frames' relative poses: for
+    scripts that render host/target pairs of one sequence."""
+
+    def __init__(self, setup: SequenceSetup, config: SynthConfig) -> None:
+        self.setup, self.config = setup, config
+        self._frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(irradiance, depth) of frame k, rendered once."""
+        if k not in self._frames:
+            self._frames[k] = render_frame(self.setup, self.config, k)
+        return self._frames[k]
+
+    def T_b_a(self, a: int, b: int) -> np.ndarray:
+        """Pose of frame a in frame b: ``T_world_cam[b]⁻¹ · T_world_cam[a]``."""
+        T_wc = self.setup.T_world_cam
+        return np.linalg.inv(T_wc[b]) @ T_wc[a]
+
+
 def render_frame(setup: SequenceSetup, config: SynthConfig, k: int
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Scene irradiance (H,W) float32 of frame k (averaged over the shutter when motion blur is
