@@ -87,6 +87,64 @@ def relative_pieces(T_cw: np.ndarray, aff: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _camera_map(T: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+                RK: np.ndarray, t: np.ndarray) -> None:
+    """``RK = R·K⁻¹`` (3, 3) and ``t`` (3,) of the relative pose ``T``, written in place."""
+    for i in range(3):
+        RK[i, 0] = T[i, 0] / fx
+        RK[i, 1] = T[i, 1] / fy
+        RK[i, 2] = T[i, 2] - T[i, 0] * cx / fx - T[i, 1] * cy / fy
+        t[i] = T[i, 3]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _project_pattern(u: float, v: float, rho: float, RK: np.ndarray, t: np.ndarray,
+                     cam: np.ndarray, wid: int, hgt: int, pk: np.ndarray) -> bool:
+    """Project the 8 pattern pixels around host pixel (u, v) at inverse depth ρ; fills
+    ``pk[k] = (u', v', x_n, y_n, 1/q_z)``. False when one is behind the camera or within
+    3 px of the border (the pair is then OOB)."""
+    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+    for k in range(NPAT):
+        uk = u + PATTERN[k, 0]
+        vk = v + PATTERN[k, 1]
+        qx = RK[0, 0] * uk + RK[0, 1] * vk + RK[0, 2] + t[0] * rho
+        qy = RK[1, 0] * uk + RK[1, 1] * vk + RK[1, 2] + t[1] * rho
+        qz = RK[2, 0] * uk + RK[2, 1] * vk + RK[2, 2] + t[2] * rho
+        if not (qz > 0.0):
+            return False
+        iz = 1.0 / qz
+        xn = qx * iz
+        yn = qy * iz
+        ku = fx * xn + cx
+        kv = fy * yn + cy
+        if not (ku > 2.0 and kv > 2.0 and ku < wid - 3 and kv < hgt - 3):
+            return False
+        pk[k, 0] = ku
+        pk[k, 1] = kv
+        pk[k, 2] = xn
+        pk[k, 3] = yn
+        pk[k, 4] = iz
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _sample_pattern(img3: np.ndarray, pk: np.ndarray, sk: np.ndarray) -> bool:
+    """``sk[k] = (I, ∂I/∂u, ∂I/∂v)`` of ``img3`` at the 8 projections ``pk[k, :2]``; False
+    when a sample is not finite. The 8 samples are independent loads (no branch between
+    them), so the CPU has their cache misses in flight together."""
+    for k in range(NPAT):
+        c0, gx, gy = bilinear3(img3, pk[k, 0], pk[k, 1])
+        sk[k, 0] = c0
+        sk[k, 1] = gx
+        sk[k, 2] = gy
+    for k in range(NPAT):
+        if not (math.isfinite(sk[k, 0]) and math.isfinite(sk[k, 1])
+                and math.isfinite(sk[k, 2])):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def _linearize_points(
     p0: int, p1: int, pu: np.ndarray, pv: np.ndarray, idepth: np.ndarray, host: np.ndarray,
     color: np.ndarray, weight: np.ndarray, img3: np.ndarray, T_rel: np.ndarray,
@@ -95,66 +153,51 @@ def _linearize_points(
     b_rel: np.ndarray, H_dd: np.ndarray, b_d: np.ndarray, H_fd: np.ndarray,
 ) -> None:
     """Points ``p0 … p1−1`` of :func:`linearize_window`: their pair states, energies and
-    per-point blocks, and their sums into ``H_rel`` / ``b_rel`` (added to what is there)."""
+    per-point blocks, and their sums into ``H_rel`` / ``b_rel`` (added to what is there).
+
+    The loop runs target by target (one image in cache at a time, the points of a host in
+    row order), and per pair in three phases: project the pattern, sample the target,
+    then residuals and Jacobians. Sampling dominates (cache misses in the target image);
+    the phases and the order change no sum: every block receives its terms in the same
+    order (points ascending, targets ascending per point).
+    """
     F = T_rel.shape[0]
     hgt = img3.shape[1]
     wid = img3.shape[2]
-    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+    fx, fy = cam[0], cam[1]
     RKi = np.empty((3, 3))
     tt = np.empty(3)
     RKl = np.empty((3, 3))
     tl = np.empty(3)
+    pk = np.empty((NPAT, 5))
+    sk = np.empty((NPAT, 3))
     rk = np.empty(NPAT)
     Wk = np.empty(NPAT)
     Jk = np.empty((NPAT, NF))
     jd = np.empty(NPAT)
     J = np.empty(NF)
-    for p in range(p0, p1):
-        h = host[p]
-        rho = idepth[p]
-        for t in range(F):
+    for t in range(F):
+        for p in range(p0, p1):
+            h = host[p]
             if t == h:
                 continue
-            T = T_rel[h, t]
-            for i in range(3):
-                RKi[i, 0] = T[i, 0] / fx
-                RKi[i, 1] = T[i, 1] / fy
-                RKi[i, 2] = T[i, 2] - T[i, 0] * cx / fx - T[i, 1] * cy / fy
-                tt[i] = T[i, 3]
-            Tl = T_rl[h, t]
-            for i in range(3):
-                RKl[i, 0] = Tl[i, 0] / fx
-                RKl[i, 1] = Tl[i, 1] / fy
-                RKl[i, 2] = Tl[i, 2] - Tl[i, 0] * cx / fx - Tl[i, 1] * cy / fy
-                tl[i] = Tl[i, 3]
+            rho = idepth[p]
+            _camera_map(T_rel[h, t], fx, fy, cam[2], cam[3], RKi, tt)
+            th = max(energy_th[h], energy_th[t])
+            if not (rho > 0.0 and _project_pattern(pu[p], pv[p], rho, RKi, tt, cam, wid, hgt,
+                                                   pk)
+                    and _sample_pattern(img3[t], pk, sk)):
+                state[p, t] = PAIR_OOB
+                energy[p, t] = th
+                continue
+            _camera_map(T_rl[h, t], fx, fy, cam[2], cam[3], RKl, tl)
             ea = math.exp(aff[t, 0] - aff[h, 0])
             bh = aff[h, 1]
             bt = aff[t, 1]
-            th = max(energy_th[h], energy_th[t])
             e_pair = 0.0
             wgrad = 0.0
-            oob = False
             for k in range(NPAT):
-                uk = pu[p] + PATTERN[k, 0]
-                vk = pv[p] + PATTERN[k, 1]
-                qx = RKi[0, 0] * uk + RKi[0, 1] * vk + RKi[0, 2] + tt[0] * rho
-                qy = RKi[1, 0] * uk + RKi[1, 1] * vk + RKi[1, 2] + tt[1] * rho
-                qz = RKi[2, 0] * uk + RKi[2, 1] * vk + RKi[2, 2] + tt[2] * rho
-                if not (qz > 0.0) or not (rho > 0.0):
-                    oob = True
-                    break
-                iz = 1.0 / qz
-                xn = qx * iz
-                yn = qy * iz
-                ku = fx * xn + cx
-                kv = fy * yn + cy
-                if not (ku > 2.0 and kv > 2.0 and ku < wid - 3 and kv < hgt - 3):
-                    oob = True
-                    break
-                c0, gx, gy = bilinear3(img3[t], ku, kv)
-                if not (math.isfinite(c0) and math.isfinite(gx) and math.isfinite(gy)):
-                    oob = True
-                    break
+                c0, gx, gy = sk[k, 0], sk[k, 1], sk[k, 2]
                 r = c0 - ea * (color[p, k] - bh) - bt
                 g2 = gx * gx + gy * gy
                 w = 0.5 * (weight[p, k] + math.sqrt(GRADIENT_WEIGHT_C / (GRADIENT_WEIGHT_C + g2)))
@@ -165,6 +208,8 @@ def _linearize_points(
                 wgrad += Wk[k] * g2
                 if with_jacobians:
                     # geometry at the linearisation point (the current one if behind)
+                    uk = pu[p] + PATTERN[k, 0]
+                    vk = pv[p] + PATTERN[k, 1]
                     lz = RKl[2, 0] * uk + RKl[2, 1] * vk + RKl[2, 2] + tl[2] * rho
                     if lz > 0.0:
                         lx = RKl[0, 0] * uk + RKl[0, 1] * vk + RKl[0, 2] + tl[0] * rho
@@ -174,7 +219,7 @@ def _linearize_points(
                         lyn = ly * liz
                         l0, l1, l2 = tl[0], tl[1], tl[2]
                     else:
-                        liz, lxn, lyn = iz, xn, yn
+                        liz, lxn, lyn = pk[k, 4], pk[k, 2], pk[k, 3]
                         l0, l1, l2 = tt[0], tt[1], tt[2]
                     j0, j1, j2, j3, j4, j5 = pose_jacobian(gx, gy, lxn, lyn, rho * liz, fx, fy)
                     Jk[k, 0] = j0
@@ -186,10 +231,6 @@ def _linearize_points(
                     Jk[k, 6] = -ea * (color[p, k] - bh)
                     Jk[k, 7] = -1.0
                     jd[k] = (gx * fx * (l0 - lxn * l2) + gy * fy * (l1 - lyn * l2)) * liz
-            if oob:
-                state[p, t] = PAIR_OOB
-                energy[p, t] = th
-                continue
             if e_pair > th or wgrad < 2.0:
                 state[p, t] = PAIR_OUTLIER
                 energy[p, t] = th

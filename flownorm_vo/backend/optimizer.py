@@ -486,15 +486,13 @@ class WindowBA:
                 term = PriorTerm.for_window(self.prior, ids)
                 if s.fej:  # live residuals of prior frames: Jacobians at x0
                     prob.T_fej = fej_poses(self.prior, ids)
-        lin = linearize(prob, s.huber, True, affine_prior=(s.affine_prior_a, s.affine_prior_b),
-                        parallel=s.parallel)
-        if fresh:
+        aff_w = (s.affine_prior_a, s.affine_prior_b)
+        if fresh:  # thresholds from the pair energies alone (no Jacobians needed)
+            lin = linearize(prob, s.huber, False, affine_prior=aff_w, parallel=s.parallel)
             for f in fresh:
                 prob.energy_th[f] = frame_energy_threshold(lin, f)
                 self.energy_th[window[f].frame_index] = float(prob.energy_th[f])
-            lin = linearize(prob, s.huber, True,
-                            affine_prior=(s.affine_prior_a, s.affine_prior_b),
-                            parallel=s.parallel)
+        lin = linearize(prob, s.huber, True, affine_prior=aff_w, parallel=s.parallel)
         d_before = prob.idepth.copy()
         res, lin = optimize_problem(prob, s, lin, term)
         drop = outlier_points(lin, prob.idepth, s.min_good)
