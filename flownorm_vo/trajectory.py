@@ -146,16 +146,25 @@ def _format_float(x: float) -> str:
     return repr(float(x))
 
 
+def _format_lines(timestamps: np.ndarray, T_world_cam: np.ndarray) -> list[str]:
+    """TUM lines of (N,) timestamps and (N, 4, 4) poses; the quaternions in one batch."""
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"T_world_cam must be (N,4,4), got {T.shape}")
+    finite = np.all(np.isfinite(T[:, :3]), axis=(1, 2))
+    values = np.full((T.shape[0], 7), math.nan)
+    if finite.any():
+        values[finite, :3] = T[finite, :3, 3]
+        values[finite, 3:] = rot_to_quat(T[finite, :3, :3]).reshape(-1, 4)
+    return [" ".join(_format_float(v) for v in (t, *row))
+            for t, row in zip(timestamps, values)]
+
+
 def _format_line(timestamp: float, T_world_cam: np.ndarray) -> str:
     T = np.asarray(T_world_cam, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"T_world_cam must be (4,4), got {T.shape}")
-    if np.all(np.isfinite(T[:3])):
-        q = rot_to_quat(T[:3, :3])
-        values = [*T[:3, 3], *q]
-    else:
-        values = [math.nan] * 7
-    return " ".join(_format_float(v) for v in (timestamp, *values))
+    return _format_lines(np.array([timestamp], np.float64), T[None])[0]
 
 
 def write_tum(path: str | Path, traj: Trajectory) -> None:
@@ -163,7 +172,7 @@ def write_tum(path: str | Path, traj: Trajectory) -> None:
 
     Quaternions are written canonical (qw ≥ 0); NaN poses are written as 7 ``nan``.
     """
-    lines = [_format_line(t, T) for t, T in zip(traj.timestamps, traj.T_world_cam)]
+    lines = _format_lines(traj.timestamps, traj.T_world_cam) if len(traj.timestamps) else []
     Path(path).write_text("".join(line + "\n" for line in lines))
 
 
