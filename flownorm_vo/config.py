@@ -259,8 +259,16 @@ class SystemConfig:
     degrade_recover: int = option(
         15, "frames in a row within the budget before the last step given up is restored",
         low=1)
+    degrade_backoff: int = option(
+        8, "a step shed again before it held for degrade_recover frames waits twice as "
+        "long for its next try, up to this factor (1: always degrade_recover)", low=1)
     degrade_ba_iterations: int = option(
         2, "window BA iterations per keyframe while ba_iterations is given up", low=1)
+    mapping_nice: int = option(
+        0, "realtime mode on Linux: the mapping thread's scheduling priority is lowered by "
+        "this many nice steps, so a frame that arrives while the BA runs is tracked first "
+        "(0: same priority as tracking; lower latency, but a slower map: docs/realtime.md)",
+        low=0, high=19)
 
     def validate(self) -> None:
         """Raise ConfigError for an unknown or repeated degradation step."""

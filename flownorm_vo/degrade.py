@@ -3,9 +3,14 @@
 At camera rate (``system.playback_speed`` > 0 or a live camera) every frame's tracking
 latency — from its release to its pose — is compared with the budget
 (``system.degrade_budget_ms``; 0 means one frame period of the playback). A frame over
-the budget sheds one more step of ``system.degrade_order``; ``system.degrade_recover``
+the budget sheds one more step of ``system.degrade_order`` (k more when it is about k
+budgets late); ``system.degrade_recover``
 frames in a row within the budget take the last step back (if that step was what kept
-the frames in time, the next frame over the budget sheds it again). The steps:
+the frames in time, the next frame over the budget sheds it again). A step shed again
+before it has held for ``degrade_recover`` frames waits twice as long before its next
+try, up to ``system.degrade_backoff`` times (a machine that cannot afford the flow then
+pays a late frame for trying it every few seconds, not every half second); a step that
+holds resets its wait. The steps:
 
 ``viewer``
     no per-frame points, residuals and flow for the viewer (the image and pose still go out).
@@ -30,6 +35,7 @@ anything, so runs stay reproducible.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -45,9 +51,15 @@ class LoadShedder:
     order: tuple[str, ...] = SHED_STEPS
     budget_ms: float = 33.0
     recover_frames: int = 15
+    max_backoff: int = 8
     level: int = 0
     frames_at_level: list[int] = field(default_factory=list)
     _calm: int = 0
+    #: per level: the factor on ``recover_frames`` before that level's step is restored
+    _backoff: list[int] = field(default_factory=list)
+    #: the level whose step was restored last and the frames since (None: it held)
+    _trial: int | None = None
+    _trial_frames: int = 0
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.order if s not in SHED_STEPS]
@@ -55,12 +67,15 @@ class LoadShedder:
             raise ValueError(f"unknown degradation step {unknown[0]!r}; known: {SHED_STEPS}")
         if len(set(self.order)) != len(self.order):
             raise ValueError(f"degradation order names a step twice: {self.order}")
+        if self.max_backoff < 1:
+            raise ValueError(f"max_backoff must be >= 1, got {self.max_backoff}")
         self.frames_at_level = [0] * (len(self.order) + 1)
+        self._backoff = [1] * (len(self.order) + 1)
 
     @classmethod
-    def from_order(cls, order: Sequence[str], budget_ms: float, recover_frames: int
-                   ) -> LoadShedder:
-        return cls(tuple(order), float(budget_ms), int(recover_frames))
+    def from_order(cls, order: Sequence[str], budget_ms: float, recover_frames: int,
+                   max_backoff: int = 8) -> LoadShedder:
+        return cls(tuple(order), float(budget_ms), int(recover_frames), int(max_backoff))
 
     @property
     def shed(self) -> frozenset[str]:
@@ -70,12 +85,25 @@ class LoadShedder:
     def update(self, latency_ms: float) -> None:
         """A frame got its pose ``latency_ms`` after its release: move the level."""
         self.frames_at_level[self.level] += 1
+        if self._trial is not None:
+            self._trial_frames += 1
         if latency_ms > self.budget_ms:
-            self.level = min(self.level + 1, len(self.order))
+            if self._trial == self.level + 1:  # the step just restored did not hold
+                self._backoff[self._trial] = min(2 * self._backoff[self._trial],
+                                                 self.max_backoff)
+                self._trial = None
+            # a frame k budgets late sheds k steps (at least one): far behind, shed faster
+            steps = max(1, math.ceil(latency_ms / self.budget_ms) - 1)
+            self.level = min(self.level + steps, len(self.order))
             self._calm = 0
         else:
+            if self._trial is not None and self._trial_frames >= self.recover_frames:
+                self._backoff[self._trial] = 1  # it held
+                self._trial = None
             self._calm += 1
-            if self._calm >= self.recover_frames and self.level > 0:
+            need = self.recover_frames * self._backoff[self.level]
+            if self.level > 0 and self._calm >= need:
+                self._trial, self._trial_frames = self.level, 0
                 self.level -= 1
                 self._calm = 0
 

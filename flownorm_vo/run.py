@@ -74,7 +74,7 @@ class Playback:
         self.oracle = oracle
         self.paced = PacedFrames(frames, cfg.playback_speed)
         self.shedder = (LoadShedder.from_order(cfg.degrade_order, cfg.degrade_budget_ms,
-                                               cfg.degrade_recover)
+                                               cfg.degrade_recover, cfg.degrade_backoff)
                         if self.paced.paced and cfg.degrade_order else None)
         self.done = 0  # frames processed or dropped so far (the next one's position)
         self.visuals = system.visuals  # what the run wants when nothing is shed

@@ -88,7 +88,8 @@ class System:
             self._features = FeaturePyramidCache(make_feature_extractor(cfg.tracker.features))
         self._ref: TrackingReference | None = None
         self._ref_lock = threading.Lock()
-        self._mapping = MappingThread(self._map) if self.realtime else None
+        self._mapping = (MappingThread(self._map, cfg.system.mapping_nice) if self.realtime
+                         else None)
         self._reset_state(anchor=np.eye(4))
 
     def _reset_state(self, anchor: np.ndarray) -> None:

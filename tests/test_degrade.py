@@ -48,6 +48,48 @@ def test_level_rises_over_budget_and_falls_after_calm_frames() -> None:
     assert sum(sh.report()["frames_at_level"]) == 19
 
 
+def test_a_frame_k_budgets_late_sheds_k_steps() -> None:
+    sh = LoadShedder(budget_ms=30.0, recover_frames=3)
+    sh.update(95.0)  # 3.2 budgets late: three steps at once
+    assert sh.level == 3
+    sh.update(40.0)  # 1.3 budgets: one more
+    assert sh.level == 4
+    sh.update(1000.0)
+    assert sh.level == len(SHED_STEPS)
+
+
+def test_a_restored_step_that_fails_at_once_waits_twice_as_long() -> None:
+    sh = LoadShedder(order=("viewer", "flow"), budget_ms=30.0, recover_frames=3,
+                     max_backoff=4)
+    sh.update(50.0)
+    sh.update(50.0)
+    assert sh.level == 2
+
+    def calm_until_restored() -> int:
+        n = 0
+        while sh.level == 2:
+            sh.update(10.0)
+            n += 1
+        return n
+
+    assert calm_until_restored() == 3
+    sh.update(50.0)  # the flow came back and the frame was late: shed again
+    assert sh.level == 2
+    assert calm_until_restored() == 6  # twice the wait
+    sh.update(50.0)
+    assert calm_until_restored() == 12  # capped at 4 x 3
+    sh.update(50.0)
+    assert calm_until_restored() == 12
+    for _ in range(3):  # this time the restored step holds: the wait is reset
+        sh.update(10.0)
+    assert sh.level == 0  # (viewer restored on the third calm frame: its own wait)
+    sh.update(50.0)
+    sh.update(50.0)
+    assert sh.level == 2 and calm_until_restored() == 3
+    with pytest.raises(ValueError, match="max_backoff"):
+        LoadShedder(max_backoff=0)
+
+
 def test_custom_order_and_bad_steps() -> None:
     sh = LoadShedder.from_order(["flow", "viewer"], 33.0, 5)
     sh.update(50.0)

@@ -42,6 +42,7 @@ from flownorm_vo.frontend.immature import (
 from flownorm_vo.frontend.pixel_selection import PixelSelector
 from flownorm_vo.frontend.pyramid import Pyramid
 from flownorm_vo.geometry.transforms import reproject
+from flownorm_vo.priority import lower_thread_priority
 from flownorm_vo.state import ActivePoints, FrameShell, Keyframe
 
 
@@ -522,8 +523,9 @@ class MappingThread:
     (:attr:`most_waiting`). :meth:`put` never blocks.
     """
 
-    def __init__(self, handle: Callable[[MappingJob], None]) -> None:
+    def __init__(self, handle: Callable[[MappingJob], None], nice: int = 0) -> None:
         self._handle = handle
+        self._nice = int(nice)
         self._cv = threading.Condition()
         self._jobs: deque[MappingJob | None] = deque()
         self._busy = False
@@ -566,6 +568,7 @@ class MappingThread:
         return self.take_error()
 
     def _loop(self) -> None:
+        lower_thread_priority(self._nice)
         while True:
             with self._cv:
                 while not self._jobs:

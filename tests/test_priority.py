@@ -1,0 +1,55 @@
+"""The mapping thread lowers its own scheduling priority (Linux), never the caller's."""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+
+import pytest
+
+from flownorm_vo.backend.mapper import MappingThread
+from flownorm_vo.priority import lower_thread_priority
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"),
+                                reason="per-thread nice values are Linux's")
+
+
+def _nice_of_this_thread() -> int:
+    return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+
+@linux_only
+def test_lowers_only_the_calling_thread() -> None:
+    main_before = _nice_of_this_thread()
+    seen: dict[str, int | bool] = {}
+
+    def body() -> None:
+        before = _nice_of_this_thread()
+        seen["changed"] = lower_thread_priority(5)
+        seen["delta"] = _nice_of_this_thread() - before
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    assert seen["changed"] is True
+    assert seen["delta"] == min(5, 19 - main_before)
+    assert _nice_of_this_thread() == main_before
+    assert lower_thread_priority(0) is False
+
+
+@linux_only
+def test_mapping_thread_runs_its_jobs_at_the_lower_priority() -> None:
+    main_nice = _nice_of_this_thread()
+    nices: list[int] = []
+    mt = MappingThread(lambda job: nices.append(_nice_of_this_thread()), nice=7)
+    mt.put(object())  # any job: the handler only records its thread's nice value
+    mt.drain()
+    assert mt.close() is None
+    assert nices == [min(19, main_nice + 7)]
+    plain: list[int] = []
+    mt = MappingThread(lambda job: plain.append(_nice_of_this_thread()))
+    mt.put(object())
+    mt.drain()
+    mt.close()
+    assert plain == [main_nice]
