@@ -157,9 +157,10 @@ class WindowProblem:
 def host_patterns(pyr: Any, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray,
                                                                   np.ndarray]:
     """(color (N, 8), weight (N, 8), valid (N,)) of host pixels (u, v) on level 0 of ``pyr``."""
-    dx, dy = pyr.gradients(0)
+    img3 = pyr.img3[0]
     c, w, _, valid = host_pattern(
-        np.ascontiguousarray(pyr.images[0], np.float32), dx, dy,
+        np.ascontiguousarray(pyr.images[0], np.float32),
+        np.ascontiguousarray(img3[:, :, 1]), np.ascontiguousarray(img3[:, :, 2]),
         u.astype(np.float32), v.astype(np.float32), PATTERN, GRADIENT_WEIGHT_C,
     )
     return c.astype(np.float64), w.astype(np.float64), valid

@@ -88,16 +88,6 @@ class Pyramid:
             self.img3.append(i3)
             self.grad_sq.append(g2)
         self.K: list[np.ndarray] = [level_intrinsics(K, lvl) for lvl in range(n_levels)]
-        self._gradients: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-    def gradients(self, level: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """``(dI/dx, dI/dy)`` of a level as (H_l, W_l) float32 C-contiguous arrays, copied
-        out of ``img3`` once (the window BA reads a keyframe's host patterns every call)."""
-        if level not in self._gradients:
-            i3 = self.img3[level]
-            self._gradients[level] = (np.ascontiguousarray(i3[:, :, 1]),
-                                      np.ascontiguousarray(i3[:, :, 2]))
-        return self._gradients[level]
 
     def size(self, level: int) -> tuple[int, int]:
         """(W_l, H_l) of a level."""
