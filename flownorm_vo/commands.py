@@ -68,6 +68,8 @@ def _print_summary(summary: dict[str, Any], out_dir: str | Path) -> None:
     table = format_timing_table(summary)
     if table:
         print(table)
+    for text in summary.get("warnings", []):
+        print(f"flownorm-vo: warning: {text}", file=sys.stderr)
     print(f"results in {out_dir}")
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from flownorm_vo.output.base import FrameResult, KeyframeRecord, Sink
 from flownorm_vo.output.flowviz import scalar_to_color
+from flownorm_vo.output.health import RmseRise
 from flownorm_vo.trajectory import Trajectory, TrajectoryWriter, write_tum
 
 
@@ -99,6 +100,7 @@ class RunFolderSink(Sink):
         self._timing_sums: dict[str, float] = {}
         self._timing_counts: dict[str, int] = {}
         self._flow_frames = 0
+        self.rmse_rise = RmseRise()
 
     def on_start(self, info: dict[str, Any]) -> None:
         self.summary.update({k: v for k, v in info.items() if _json_safe(v)})
@@ -113,6 +115,8 @@ class RunFolderSink(Sink):
         if result.T_world_cam is not None and result.status != "lost":
             self._writer.append(result.timestamp, result.T_world_cam)
             s["frames_tracked"] += 1
+        if result.status in ("tracked", "keyframe"):
+            self.rmse_rise.add(result.index, float(result.rmse))
         if result.flow_used:
             self._flow_frames += 1
         for k, v in result.timings_ms.items():
@@ -139,6 +143,7 @@ class RunFolderSink(Sink):
 
     def on_reset(self, frame_index: int, reason: str) -> None:
         self.summary["resets"].append({"frame": frame_index, "reason": reason})
+        self.rmse_rise.new_map()
         self._write_summary()
 
     def close(self, status: str, error: str | None = None) -> None:
@@ -155,6 +160,10 @@ class RunFolderSink(Sink):
             k: self._timing_sums[k] / self._timing_counts[k] for k in self._timing_sums
         }
         s["timing_frames"] = dict(self._timing_counts)  # frames each stage ran on
+        s["tracking_rmse"] = self.rmse_rise.report()
+        warning = self.rmse_rise.warning()
+        if warning:
+            s["warnings"] = [*s.get("warnings", []), warning]
         self._write_summary()
 
     def _write_summary(self) -> None:
