@@ -66,6 +66,8 @@ def row_from_summary(task: RunTask, summary: dict[str, Any], wall_s: float) -> d
         "fps": summary.get("fps"),
         "wall_time_s": wall_s,
         "timing_ms_per_frame": summary.get("timing_ms_per_frame", {}),
+        # the tracking RMSE's largest rise against its map's start (output/health.py)
+        "rmse_rise": (summary.get("tracking_rmse") or {}).get("max_ratio", math.nan),
     })
     return row
 
@@ -78,7 +80,7 @@ def failed_row(task: RunTask, message: str, wall_s: float = math.nan) -> dict[st
                 "metrics": {}, "keyframe_metrics": {}, "losses": 0, "resets": [], "lost": True,
                 "frames": None,
                 "frames_tracked": None, "keyframes": None, "fps": None,
-                "wall_time_s": wall_s})
+                "wall_time_s": wall_s, "rmse_rise": math.nan})
     return row
 
 

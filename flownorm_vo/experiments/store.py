@@ -30,7 +30,7 @@ CSV_COLUMNS = (
     "repetition", "seed", "status", "error", "e_align", "e_scale", "e_rot_deg", "e_rmse",
     "ate_rmse", "ate_percent", "scale_drift", "kf_e_align", "kf_ate_percent",
     "kf_scale_drift", "losses", "resets", "lost", "frames", "frames_tracked",
-    "keyframes", "fps", "wall_time_s", "out_dir",
+    "keyframes", "fps", "wall_time_s", "rmse_rise", "out_dir",
 )
 
 
