@@ -162,6 +162,7 @@ def _fake_run(calls: list[str]):
         e = 0.01 * task.skip
         return {"status": "finished", "frames": 100 // task.skip, "frames_tracked": 90,
                 "losses": int(task.skip == 3), "resets": [], "fps": 50.0,
+                "tracking_rmse": {"max_ratio": 1.0 + task.skip},
                 "metrics": {"e_align": e, "e_scale": 1.0, "e_rot_deg": 0.1, "e_rmse": e}}
     return run
 
@@ -182,10 +183,12 @@ def test_resume_and_failure_recorded(tmp_path: Path, folders: Path,
     assert all(r["e_align"] == "inf" for r in failed)
     ok = next(r for r in rows if r["status"] == "finished" and r["skip"] == 3)
     assert ok["lost"] and ok["losses"] == 1 and ok["e_align"] == pytest.approx(0.03)
+    assert ok["rmse_rise"] == pytest.approx(4.0)  # summary.json's tracking_rmse.max_ratio
     lines = (out / "results.jsonl").read_text().splitlines()
     assert len(lines) == n
     with open(out / "results.csv") as f:
-        assert len(list(csv.DictReader(f))) == n
+        csv_rows = list(csv.DictReader(f))
+        assert len(csv_rows) == n and "rmse_rise" in csv_rows[0]
     # second invocation: nothing to run
     calls.clear()
     run_experiment(spec, tmp_path / "out")
