@@ -93,7 +93,8 @@ class LoadShedder:
                                                  self.max_backoff)
                 self._trial = None
             # a frame k budgets late sheds k steps (at least one): far behind, shed faster
-            steps = max(1, math.ceil(latency_ms / self.budget_ms) - 1)
+            late = latency_ms / self.budget_ms if self.budget_ms > 0 else 2.0
+            steps = max(1, math.ceil(min(late, len(self.order) + 1.0)) - 1)
             self.level = min(self.level + steps, len(self.order))
             self._calm = 0
         else:

@@ -56,6 +56,9 @@ def test_a_frame_k_budgets_late_sheds_k_steps() -> None:
     assert sh.level == 4
     sh.update(1000.0)
     assert sh.level == len(SHED_STEPS)
+    unset = LoadShedder(budget_ms=0.0)  # no frame period known yet: one step, no error
+    unset.update(float("inf"))
+    assert unset.level == 1
 
 
 def test_a_restored_step_that_fails_at_once_waits_twice_as_long() -> None:
