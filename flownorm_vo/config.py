@@ -102,6 +102,10 @@ class OutputConfig:
 
     out_dir: str = option("runs/latest", "folder the run writes into")
     save_points: bool = option(True, "write the final point cloud as points.ply")
+    rmse_warn_ratio: float = option(
+        2.5, "warn (summary.json warnings, printed) when a tracked frame's RMSE exceeds "
+        "this many times the median of its map's first 20 frames: a map that thins out "
+        "drifts without a loss (docs/usage.md)", low=1.0)
 
 
 @dataclass

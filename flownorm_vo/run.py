@@ -213,7 +213,8 @@ def run_sequence(
         from flownorm_vo.trajectory import write_tum
 
         write_tum(out / GROUND_TRUTH_FILE, ds.ground_truth)
-    files = RunFolderSink(out, save_points=cfg.output.save_points)
+    files = RunFolderSink(out, save_points=cfg.output.save_points,
+                          rmse_warn_ratio=cfg.output.rmse_warn_ratio)
     sinks = [files, ProgressSink(total=n_total, enabled=progress), *(extra_sinks or [])]
     group = SinkGroup(sinks)
     system = System(cfg, ds.K, ds.width, ds.height, flow_source=flow_source, sinks=group,

@@ -50,3 +50,9 @@ def test_run_folder_reports_it_in_summary(tmp_path: Path) -> None:
     quiet.close("finished")
     s = json.loads((tmp_path / "quiet" / "summary.json").read_text())
     assert s["tracking_rmse"]["frames_over"] == 0 and "warnings" not in s
+    lenient = RunFolderSink(tmp_path / "lenient", save_points=False, rmse_warn_ratio=4.0)
+    for i in range(30):  # the same 3.5x climb under output.rmse_warn_ratio = 4
+        lenient.on_frame(FrameResult(i, i / 30.0, T, "tracked", rmse=2.0 if i < 25 else 7.0))
+    lenient.close("finished")
+    s = json.loads((tmp_path / "lenient" / "summary.json").read_text())
+    assert s["tracking_rmse"]["warn_ratio"] == 4.0 and "warnings" not in s

@@ -19,7 +19,7 @@ import numpy as np
 
 from flownorm_vo.output.base import FrameResult, KeyframeRecord, Sink
 from flownorm_vo.output.flowviz import scalar_to_color
-from flownorm_vo.output.health import RmseRise
+from flownorm_vo.output.health import WARN_RATIO, RmseRise
 from flownorm_vo.trajectory import Trajectory, TrajectoryWriter, write_tum
 
 
@@ -82,7 +82,8 @@ def height_colors(points_world: np.ndarray) -> np.ndarray:
 class RunFolderSink(Sink):
     """Writes trajectory.txt (incrementally), keyframes.txt, points.ply and summary.json."""
 
-    def __init__(self, out_dir: str | Path, save_points: bool = True) -> None:
+    def __init__(self, out_dir: str | Path, save_points: bool = True,
+                 rmse_warn_ratio: float = WARN_RATIO) -> None:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.save_points = save_points
@@ -100,7 +101,7 @@ class RunFolderSink(Sink):
         self._timing_sums: dict[str, float] = {}
         self._timing_counts: dict[str, int] = {}
         self._flow_frames = 0
-        self.rmse_rise = RmseRise()
+        self.rmse_rise = RmseRise(warn_ratio=rmse_warn_ratio)
 
     def on_start(self, info: dict[str, Any]) -> None:
         self.summary.update({k: v for k, v in info.items() if _json_safe(v)})

@@ -5,12 +5,12 @@ and ``lost_rmse_factor`` × the last frame's, so a map that thins out over sever
 keyframes passes: the RMSE climbs 1.3-1.5× per frame and the trajectory bends away with no
 loss (docs/precision.md, "Still open"; docs/realtime.md, the p5 drift). The ratio of each
 tracked frame's RMSE to the median of the first frames tracked since the last
-(re)initialisation shows it. Measured (``dso``): at most 2.0× on 7 runs that track well
-(demo, p1, p2, p6, p7 at skips 1-6), 2.0-2.2× on two that lose their scale while turning at
-near standstill (p4, p8: a scale collapse is ``scale_drift``'s to show); 3.3× on p1 at
-skip 8 and 3.75× on the p5 real-time drift, but only 2.4× on p1 at skip 5 (11 % ATE), which
-the 3× threshold does not flag. A threshold low enough for that one would sit within 10 %
-of the good runs' maximum, on nine runs of rendered data: too little to trust.
+(re)initialisation shows it. Calibrated on the precision sweep (208 runs of ``dso`` and
+``flownorm``, skips 1-13, docs/results.md): the 104 runs that track well (ATE < 1 %, no
+loss) reach at most 2.65× (p95 2.10×); of the 67 that drift without a loss (ATE ≥ 1 %),
+32 pass 2.5× and 10 pass 3×. So the default ratio 2.5 (``output.rmse_warn_ratio``) warns
+on one good run in a hundred and on half the silent drifts; most of the others are scale
+collapses while turning at near standstill (p8), which ``scale_drift`` shows instead.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from typing import Any
 
 #: tracked frames whose median RMSE is the start value of a map
 START_FRAMES = 20
-#: the rise (RMSE / start) counted as a warning
-WARN_RATIO = 3.0
+#: the rise (RMSE / start) counted as a warning (``output.rmse_warn_ratio``)
+WARN_RATIO = 2.5
 
 
 @dataclass
