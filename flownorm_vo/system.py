@@ -26,6 +26,7 @@ import logging
 import math
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -73,8 +74,8 @@ class System:
             raise ValueError(f"method {self.method!r} needs a flow source")
         self.realtime = cfg.system.mode == "realtime"
         self.sink = sinks or Sink()
-        self.mapper = Mapper(cfg.mapping, self.K, self.width, self.height, cfg.seed,
-                             shared_cores=self.realtime)
+        mapping = replace(cfg.mapping, ba_parallel=cfg.mapping.ba_parallel and not self.realtime)
+        self.mapper = Mapper(mapping, self.K, self.width, self.height, cfg.seed)
         self.shells: list[FrameShell] = []
         self.keyframes_all: list[Keyframe] = []  # every keyframe ever made (poses refined by BA)
         self.losses = self.init_failures = self.flow_late = 0
@@ -88,8 +89,7 @@ class System:
             self._features = FeaturePyramidCache(make_feature_extractor(cfg.tracker.features))
         self._ref: TrackingReference | None = None
         self._ref_lock = threading.Lock()
-        self._mapping = (MappingThread(self._map, cfg.system.mapping_nice) if self.realtime
-                         else None)
+        self._mapping = MappingThread(self._map, cfg.system.mapping_nice) if self.realtime else None
         self._reset_state(anchor=np.eye(4))
 
     def _reset_state(self, anchor: np.ndarray) -> None:

@@ -1,4 +1,5 @@
-"""The mapping thread lowers its own scheduling priority (Linux), never the caller's."""
+"""Real-time mode's mapping thread: it lowers its own scheduling priority (Linux), never the
+caller's, and its bundle adjustment stays on one core."""
 
 from __future__ import annotations
 
@@ -53,3 +54,21 @@ def test_mapping_thread_runs_its_jobs_at_the_lower_priority() -> None:
     mt.drain()
     mt.close()
     assert plain == [main_nice]
+
+
+def test_the_parallel_ba_is_kept_to_deterministic_mode() -> None:
+    import numpy as np
+
+    from flownorm_vo.config import load_config
+    from flownorm_vo.system import System
+
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    for mode, expected in (("deterministic", True), ("realtime", False)):
+        cfg = load_config(None, ["method=dso", f"system.mode={mode}",
+                                 "mapping.ba_parallel=true"])
+        system = System(cfg, K, 160, 120)
+        try:
+            assert system.mapper.cfg.ba_parallel is expected
+            assert cfg.mapping.ba_parallel is True  # the run's config itself is untouched
+        finally:
+            system.finish()

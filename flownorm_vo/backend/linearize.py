@@ -61,20 +61,31 @@ CHUNKS = 8  # point blocks of linearize_window_parallel (fixed: results independ
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def relative_poses(T_cw: np.ndarray) -> np.ndarray:
+    """Per ordered pair (h, t) of window frames: ``T_th = T_cw[t]·T_cw[h]⁻¹`` (F, F, 4, 4)."""
+    F = T_cw.shape[0]
+    T_rel = np.zeros((F, F, 4, 4))
+    for h in range(F):
+        T_hc = se3_inverse(T_cw[h])
+        for t in range(F):
+            T_rel[h, t] = T_cw[t] @ T_hc
+    return T_rel
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def relative_pieces(T_cw: np.ndarray, aff: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per ordered pair (h, t): ``T_th`` (F, F, 4, 4) and host maps ``M_th`` (F, F, 8, 8).
+    """Per ordered pair (h, t): ``T_th`` (:func:`relative_poses`) and host maps ``M_th``
+    (F, F, 8, 8).
 
     ``M_th`` maps the relative 8-vector Jacobian to the host's absolute parameters
     (see the module docstring); the diagonal pairs hold identity / zeros.
     """
     F = T_cw.shape[0]
-    T_rel = np.zeros((F, F, 4, 4))
+    T_rel = relative_poses(T_cw)
     M = np.zeros((F, F, NF, NF))
     for h in range(F):
-        T_hc = se3_inverse(T_cw[h])
         for t in range(F):
-            T = T_cw[t] @ T_hc
-            T_rel[h, t] = T
+            T = T_rel[h, t]
             if t == h:
                 continue
             Ad = se3_adjoint(T)
@@ -295,8 +306,8 @@ def linearize_window(
     state, energy, H_dd, b_d, H_fd = _point_outputs(n, F)
     H_rel = np.zeros((F, F, NF, NF))
     b_rel = np.zeros((F, F, NF))
-    T_rel, _ = relative_pieces(T_cw, aff)
-    T_rl, _ = relative_pieces(T_lin, aff)
+    T_rel = relative_poses(T_cw)
+    T_rl = relative_poses(T_lin)
     _linearize_points(0, n, pu, pv, idepth, host, color, weight, img3, T_rel, T_rl, aff,
                       energy_th, cam, huber, with_jacobians, state, energy, H_rel, b_rel,
                       H_dd, b_d, H_fd)
@@ -335,8 +346,8 @@ def linearize_window_parallel(
     state, energy, H_dd, b_d, H_fd = _point_outputs(n, F)
     H_part = np.zeros((CHUNKS, F, F, NF, NF))
     b_part = np.zeros((CHUNKS, F, F, NF))
-    T_rel, _ = relative_pieces(T_cw, aff)
-    T_rl, _ = relative_pieces(T_lin, aff)
+    T_rel = relative_poses(T_cw)
+    T_rl = relative_poses(T_lin)
     for c in prange(CHUNKS):
         _linearize_points(c * n // CHUNKS, (c + 1) * n // CHUNKS, pu, pv, idepth, host, color,
                           weight, img3, T_rel, T_rl, aff, energy_th, cam, huber,

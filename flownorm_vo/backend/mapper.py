@@ -78,11 +78,8 @@ class Mapper:
     """
 
     def __init__(self, cfg: MappingConfig, K: np.ndarray, width: int, height: int,
-                 seed: int, shared_cores: bool = False) -> None:
-        """``shared_cores``: mapping runs beside tracking (real-time mode), so the BA stays
-        on one core (``mapping.ba_parallel`` applies only otherwise)."""
+                 seed: int) -> None:
         self.cfg = cfg
-        self.shared_cores = shared_cores
         self.K = K
         self.Kinv = np.linalg.inv(K)
         self.width = width
@@ -477,8 +474,6 @@ class Mapper:
             return
         if self.ba is None:
             self.ba = WindowBA(self.cfg, self.K)
-            if self.shared_cores:
-                self.ba.settings = dataclasses.replace(self.ba.settings, parallel=False)
         full = self.ba.settings
         if iterations is not None and iterations < full.iterations:
             self.ba.settings = dataclasses.replace(full, iterations=iterations)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from flownorm_vo.geometry.camera import scale_intrinsics
 from flownorm_vo.kernels import image as kimage
 from flownorm_vo.kernels import image_reference as kimage_ref
 
@@ -27,14 +28,9 @@ def pyramid_level_count(width: int, height: int, max_levels: int = MAX_PYRAMID_L
 
 
 def level_intrinsics(K: np.ndarray, level: int) -> np.ndarray:
-    """Intrinsics (3,3) float64 of pyramid level ``level`` from the level-0 K."""
-    s = 0.5**level
-    K_l = np.eye(3)
-    K_l[0, 0] = K[0, 0] * s
-    K_l[1, 1] = K[1, 1] * s
-    K_l[0, 2] = (K[0, 2] + 0.5) * s - 0.5
-    K_l[1, 2] = (K[1, 2] + 0.5) * s - 0.5
-    return K_l
+    """Intrinsics (3,3) float64 of pyramid level ``level`` from the level-0 K: the image
+    scaled by 2^-level, pixel centres kept (:func:`.camera.scale_intrinsics`)."""
+    return scale_intrinsics(np.asarray(K, np.float64), (2**level, 2**level), (1, 1))
 
 
 class Pyramid:
