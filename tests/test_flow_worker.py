@@ -101,6 +101,50 @@ def test_a_cancelled_frame_can_still_become_a_keyframe() -> None:
         assert w.cached_keyframes() == [0, 2]
 
 
+
+def test_a_frame_cancelled_by_wait_is_counted_once() -> None:
+    src = SplitSource(delay_s=0.2)
+    with FlowWorker(src, budget_ms=20) as w:
+        w.submit(0, _img(1), None)
+        time.sleep(0.05)  # the worker is encoding frame 0
+        w.promote(0)
+        assert w.wait(w.submit(1, _img(2), 0)) is None  # late: wait() cancels it
+        w.submit(2, _img(3), 0)  # sweeps frame 1 out of the list: no second count
+        assert w.cancelled == 1
+
+
+def test_evictions_act_at_once_and_bookkeeping_never_piles_up() -> None:
+    """While the worker is busy, keyframes come and go: evictions are applied at once,
+    a queued promotion of an evicted frame is dropped, nothing accumulates."""
+    src = SplitSource(delay_s=0.3)
+    with FlowWorker(src, budget_ms=0) as w:
+        w.wait(w.submit(0, _img(0), None), 5000)
+        w.promote(0)
+        assert w.cached_keyframes() == [0] and w.pending() == 0  # promoted at once
+        w.submit(1, _img(1), 0)  # the worker is busy on this one for 0.3 s
+        time.sleep(0.02)
+        for i in range(2, 8):
+            w.submit(i, _img(i), 0)
+            w.promote(i)
+            w.evict(i - 2 if i > 2 else 0)
+            assert w.pending() <= 3  # newest frame + promotions still to be encoded
+        w.wait(w.submit(8, _img(8), 7), 5000)
+        assert w.cached_keyframes() == [6, 7]
+
+
+def test_a_keyframe_evicted_while_being_encoded_is_not_kept() -> None:
+    src = SplitSource(delay_s=0.15)
+    with FlowWorker(src, budget_ms=0) as w:
+        w.submit(1, _img(1), None)  # the worker starts this one
+        time.sleep(0.02)
+        w.submit(2, _img(2), None)  # queued ...
+        w.promote(2)
+        w.submit(3, _img(3), None)  # ... cancelled: its promotion now carries the image
+        time.sleep(0.2)  # the worker is encoding frame 2 for its promotion
+        w.evict(2)
+        w.wait(w.submit(4, _img(4), None), 5000)
+        assert 2 not in w.cached_keyframes()
+
 def test_source_exception_surfaces_in_caller() -> None:
     class Broken(SplitSource):
         def decode(self, host: float, target: float) -> FlowField:

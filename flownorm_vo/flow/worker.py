@@ -13,7 +13,8 @@ flow is not queued: a prediction not started yet never runs, and a new submissio
 every earlier one still waiting (the tracker has moved on). A cancelled frame keeps its
 image, so it can still become a keyframe: its features are computed when it is promoted
 (the system promotes a frame before it submits the next one).
-The task list therefore holds at most the newest frame plus the keyframe bookkeeping.
+Evictions act at once, and a promotion too when the frame's features exist, so the task
+list holds at most the newest frame plus promotions of keyframes still to be encoded.
 Exceptions raised in the worker surface in the caller when it waits. ``close`` shuts the
 thread down cleanly and is idempotent.
 """
@@ -63,6 +64,8 @@ class FlowWorker:
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._tasks: deque[Any] = deque()
+        self._promoting: int | None = None  # the promotion the worker is busy on
+        self._promotion_dropped = False
         self._closed = False
         self.late = 0
         self.cancelled = 0
@@ -100,11 +103,13 @@ class FlowWorker:
             kept: deque[Any] = deque()
             images: dict[int, np.ndarray] = {}
             for task in self._tasks:  # frames not started yet are stale: cancel them
-                if task is not _STOP and task[0] == "frame" and task[4].cancel():
+                was_cancelled = task is not _STOP and task[0] == "frame" and task[4].cancelled()
+                if task is not _STOP and task[0] == "frame" and (
+                        was_cancelled or task[4].cancel()):
                     # no _remember here: that could push out the features of a frame the
                     # worker is busy on, promoted after it in the list
                     images[task[1]] = task[2]
-                    self.cancelled += 1
+                    self.cancelled += not was_cancelled  # wait() counted its own
                 elif task is not _STOP and task[0] == "promote" and task[1] in images:
                     kept.append(("promote", task[1], images[task[1]], None, None))
                 else:
@@ -115,12 +120,28 @@ class FlowWorker:
         return fut if given_up is None else given_up
 
     def promote(self, frame_id: int) -> None:
-        """Keep the features of an already submitted frame: it became a keyframe."""
-        self._put(("promote", frame_id, None, None, None))
+        """Keep the features of an already submitted frame: it became a keyframe.
+
+        Features already computed move at once; otherwise the worker moves them after it
+        has encoded the frame (the promotion queues behind the frame's task).
+        """
+        with self._wake:
+            features = self._recent.get(frame_id)
+            queued = any(t is not _STOP and t[1] == frame_id for t in self._tasks)
+            if features is not None and not isinstance(features, _Unencoded) and not queued:
+                self._keyframes[frame_id] = features
+                return
+            self._tasks.append(("promote", frame_id, None, None, None))
+            self._wake.notify()
 
     def evict(self, frame_id: int) -> None:
-        """Drop a keyframe's features: it left the window."""
-        self._put(("evict", frame_id, None, None, None))
+        """Drop a keyframe's features at once: it left the window (a promotion of it
+        still queued is dropped with them)."""
+        with self._lock:
+            self._keyframes.pop(frame_id, None)
+            self._promotion_dropped |= self._promoting == frame_id
+            self._tasks = deque(t for t in self._tasks
+                                if t is _STOP or t[0] != "promote" or t[1] != frame_id)
 
     def pending(self) -> int:
         """Tasks waiting for the worker thread (bounded: see the module docstring)."""
@@ -199,6 +220,8 @@ class FlowWorker:
                 while not self._tasks:
                     self._wake.wait()
                 task = self._tasks.popleft()
+                if task is not _STOP and task[0] == "promote":
+                    self._promoting, self._promotion_dropped = task[1], False
             if task is _STOP:
                 return
             kind, frame_id, image, ref, fut = task
@@ -211,14 +234,13 @@ class FlowWorker:
                 if isinstance(features, _Unencoded):  # its flow was cancelled
                     features = self._encode(features.image)
                 with self._lock:
+                    self._promoting = None
+                    if self._promotion_dropped:  # evicted while it was being encoded
+                        continue
                     if features is not None:
                         self._keyframes[frame_id] = features
                     else:
                         log.warning("flow worker: frame %d promoted but not encoded", frame_id)
-                continue
-            if kind == "evict":
-                with self._lock:
-                    self._keyframes.pop(frame_id, None)
                 continue
             if fut.set_running_or_notify_cancel() is False:  # cancelled late
                 with self._lock:
