@@ -85,6 +85,9 @@ class Playback:
         system, shedder, paced = self.system, self.shedder, self.paced
         if paced.paced and self.cfg.warm_up_frames > 0 and self.oracle is None:
             paced.source = self._warm_up(paced.source, self.cfg.warm_up_frames, paced.live)
+        ahead = None  # as fast as possible with a flow method: the next frame read ahead
+        if not paced.paced and self.oracle is None and system.requests.wants_flow:
+            ahead = paced.source = _Lookahead(paced.source)
         for item in paced:
             checkpoint()
             sigint_test_point("frame")
@@ -96,7 +99,8 @@ class Playback:
             host = system.flow_host_index
             if self.oracle is not None and host is not None:
                 flow = self.oracle.flow(host, rec.index)
-            system.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms, flow=flow)
+            system.process(rec.index, rec.timestamp, rec.image, rec.exposure_ms, flow=flow,
+                           upcoming=ahead.peek() if ahead is not None else None)
             latency_ms = paced.posed(item)
             if shedder is not None:
                 if self.cfg.degrade_budget_ms <= 0 and math.isfinite(paced.period_ms):
@@ -144,6 +148,38 @@ class Playback:
         if self.shedder is not None:
             out["degradation"] = self.shedder.report()
         return out
+
+
+class _Lookahead:
+    """Frames with the next one read ahead (:meth:`peek`), for the flow lookahead of
+    :mod:`flownorm_vo.flow.requests`. An error reading the next frame is raised when its
+    turn comes, so the frame before it is still processed and written."""
+
+    _EMPTY = object()
+
+    def __init__(self, frames: Any) -> None:
+        self._it = iter(frames)
+        self._next: Any = self._EMPTY
+        self._error: Exception | None = None
+
+    def peek(self) -> Any:
+        """The next frame, read now if not yet (None at the end or if it cannot be read)."""
+        if self._next is self._EMPTY and self._error is None:
+            try:
+                self._next = next(self._it, None)
+            except Exception as exc:  # raised in its turn by __iter__
+                self._error = exc
+        return None if self._next is self._EMPTY else self._next
+
+    def __iter__(self) -> Any:
+        while True:
+            frame = self.peek()
+            if self._error is not None:
+                raise self._error
+            if frame is None:
+                return
+            self._next = self._EMPTY
+            yield frame
 
 
 class _LiveRest:

@@ -7,7 +7,8 @@
    first two keyframes;
 2. else the trial ladder (:func:`.frontend.trials.trial_ladder`), with a FlowInit pose
    inserted when flow is used (``method: flowinit`` / ``flownorm``); flow comes from the
-   flow worker's thread (:mod:`.flow.worker`), asked before the pyramid is built;
+   flow worker's thread (:mod:`.flow.worker`), asked before the pyramid is built, or
+   while the frame before was mapped (:mod:`.flow.requests`);
 3. coarse-to-fine tracking against the newest keyframe's :class:`TrackingReference`
    (FlowNorm weights on the coarsest levels with ``method: flownorm``); a failed track
    is a loss: the window is dropped, initialisation restarts here at the last good pose;
@@ -36,7 +37,7 @@ from flownorm_vo.config import Config
 from flownorm_vo.features import make_feature_extractor
 from flownorm_vo.features.pyramid import FeaturePyramidCache
 from flownorm_vo.flow.base import FlowField
-from flownorm_vo.flow.prior import MotionPrior
+from flownorm_vo.flow.requests import FlowRequests
 from flownorm_vo.flow.worker import FlowWorker, NoFlow
 from flownorm_vo.frontend.brightness import compose_affine, relative_affine
 from flownorm_vo.frontend.flowinit import flowinit_trial
@@ -83,6 +84,8 @@ class System:
         budget = cfg.flow.budget_ms if self.realtime else 1e9
         self.worker: FlowWorker | NoFlow = (
             NoFlow() if flow_source is None else FlowWorker(flow_source, budget_ms=budget))
+        self.requests = FlowRequests(self.worker, self.method, cfg.flow, self.K,
+                                     (self.width, self.height))
         self.featuremetric = cfg.tracker.alignment == "featuremetric"
         self._features: FeaturePyramidCache | None = None  # feature-metric alignment
         if self.featuremetric:
@@ -124,8 +127,14 @@ class System:
         return self._init_first[0] if self._init_first is not None else None
 
     def process(self, index: int, timestamp: float, image: np.ndarray,
-                exposure: float | None = None, flow: FlowField | None = None) -> FrameResult:
-        """Process one frame; ``flow`` overrides the configured source (oracle runs)."""
+                exposure: float | None = None, flow: FlowField | None = None,
+                upcoming: Any = None) -> FrameResult:
+        """Process one frame; ``flow`` overrides the configured source (oracle runs).
+
+        ``upcoming``: the next frame's record (``index``, ``timestamp``, ``image``) when the
+        caller has it already; a deterministic run then asks for its flow ahead
+        (:mod:`.flow.requests`), with identical results.
+        """
         self._raise_mapping_error()
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
@@ -133,7 +142,7 @@ class System:
             pyr = self._pyramid(image, timings)
             result = self._initialize(index, timestamp, image, pyr, exposure, flow, timings)
         else:
-            result = self._track(index, timestamp, image, exposure, flow, timings)
+            result = self._track(index, timestamp, image, exposure, flow, timings, upcoming)
         result.timings_ms["frame"] = (time.perf_counter() - t0) * 1e3
         self.sink.on_frame(result)
         return result
@@ -235,14 +244,15 @@ class System:
     # ---------------------------------------------------------------- tracking
     def _track(self, index: int, timestamp: float, image: np.ndarray,
                exposure: float | None, flow: FlowField | None,
-               timings: dict[str, float]) -> FrameResult:
+               timings: dict[str, float], upcoming: Any = None) -> FrameResult:
         """Track a frame against the newest keyframe from the trial ladder, decide whether
         it becomes a keyframe and hand it to mapping."""
         ref = self._current_reference()
         assert self._last is not None
         tries = trial_ladder(ref.T_world_ref, self._last, self._prelast,
                              self.cfg.tracking.rotation_tries, timestamp)
-        fut = self._request_flow(index, image, ref, tries[0], flow)
+        flow_given = flow is not None  # the oracle's
+        fut = self.requests.request(index, image, ref, tries[0], flow_given)
         pyr = self._pyramid(image, timings)  # while the flow worker runs
         alpha0, beta0 = relative_affine(ref.affine, self._last.affine)
         if exposure and self._last.exposure:
@@ -274,6 +284,9 @@ class System:
         is_kf, why = self._keyframe_decision(res)
         if is_kf:
             self.worker.promote(index)
+        elif upcoming is not None and not flow_given and not self.realtime:
+            self.requests.prefetch(upcoming.index, upcoming.image, ref, trial_ladder(
+                ref.T_world_ref, self._last, self._prelast, 0, upcoming.timestamp)[0])
         t0 = time.perf_counter()
         job = MappingJob(shell, pyr, is_kf)
         if self._mapping is not None:  # real-time: the mapping thread takes it
@@ -302,19 +315,6 @@ class System:
             self._frames_since_kf = 0
             self._first_rmse = math.nan
         return ref
-
-    def _request_flow(self, index: int, image: np.ndarray, ref: TrackingReference,
-                      T_pred: np.ndarray, flow: FlowField | None) -> Any:
-        """Ask the flow worker for reference→frame flow (FlowNorm / FlowInit, no flow given);
-        else only have the frame encoded, in case it becomes a keyframe."""
-        if flow is not None or self.method not in ("flownorm", "flowinit"):
-            self.worker.submit(index, image, None)
-            return None
-        prior = None
-        if self.cfg.flow.motion_prior:  # the flow the constant-motion prediction implies
-            prior = MotionPrior.from_points(ref.tracker.points[0], T_pred, self.K,
-                                            (self.width, self.height), self.cfg.flow.prior_cell_px)
-        return self.worker.submit(index, image, ref.frame_index, prior)
 
     def _accept(self, shell: FrameShell, res: TrackResult) -> None:
         """Record a tracked frame and the RMSEs the next frames are judged against."""
