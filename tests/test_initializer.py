@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -19,7 +20,7 @@ from flownorm_vo.frontend.init_coarse import (
     schur_reduce,
     smooth_idepth,
 )
-from flownorm_vo.frontend.init_flow import triangulate
+from flownorm_vo.frontend.init_flow import cheirality_pose, triangulate
 from flownorm_vo.frontend.initializer import (
     REASON_PARALLAX,
     Initializer,
@@ -255,6 +256,31 @@ def test_triangulate_recovers_depth() -> None:
     np.testing.assert_allclose(z1, X[:, 2], rtol=1e-9)
     np.testing.assert_allclose(z2, X2[:, 2], rtol=1e-9)
 
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_cheirality_pose_picks_what_recover_pose_picks(seed: int) -> None:
+    """Same (R, t) as cv2.recoverPose, bit for bit, on noisy matches of a random motion
+    with an outlier mask; the true motion from the true essential matrix."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[480.0, 0, 320], [0, 480.0, 240], [0, 0, 1]])
+    R = euler_to_rot(*rng.uniform(-0.1, 0.1, (3, 1)))[0]
+    t = rng.normal(size=3)
+    t /= np.linalg.norm(t)
+    X = np.column_stack([rng.uniform(-2, 2, 800), rng.uniform(-1.5, 1.5, 800),
+                         rng.uniform(2, 8, 800)])
+    x2 = X @ R.T + t
+    p1 = X[:, :2] / X[:, 2:] * 480.0 + [320, 240] + rng.normal(0, 0.3, (800, 2))
+    p2 = x2[:, :2] / x2[:, 2:] * 480.0 + [320, 240] + rng.normal(0, 0.3, (800, 2))
+    E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.RANSAC, threshold=1.0)
+    E = E[:3]
+    mask[rng.random(800) < 0.2] = 0
+    _, R_cv, t_cv, _ = cv2.recoverPose(E, p1, p2, K, mask=mask.copy())
+    R_ours, t_ours = cheirality_pose(E, p1, p2, K, mask)
+    assert np.array_equal(R_ours, R_cv) and np.array_equal(t_ours, t_cv.reshape(3))
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    R_true, t_true = cheirality_pose(tx @ R, p1, p2, K, np.ones(800, np.uint8))
+    assert np.allclose(R_true, R, atol=1e-9) and np.allclose(t_true, t, atol=1e-9)
 
 def test_config_validation() -> None:
     with pytest.raises(ConfigError):

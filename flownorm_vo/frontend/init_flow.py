@@ -1,10 +1,10 @@
 """Two-view geometry of the flow-seeded initializer: essential matrix, triangulation, parallax.
 
 Correspondences come from a dense flow field at selected first-frame pixels; OpenCV's
-five-point RANSAC (``cv2.findEssentialMat``) and cheirality test (``cv2.recoverPose``) give
-the relative pose up to scale, and a per-point two-ray least-squares triangulation gives the
-first-frame depths. The photometric refinement that follows reuses the coarse initializer's
-kernels (:mod:`flownorm_vo.frontend.init_coarse`).
+five-point RANSAC (``cv2.findEssentialMat``) and a cheirality test (:func:`cheirality_pose`,
+``cv2.recoverPose``'s rule) give the relative pose up to scale, and a per-point two-ray
+least-squares triangulation gives the first-frame depths. The photometric refinement that
+follows reuses the coarse initializer's kernels (:mod:`flownorm_vo.frontend.init_coarse`).
 
 Convention:
     ``T_second_first`` maps first-camera coordinates to second-camera coordinates
@@ -122,6 +122,32 @@ def sampson_sq(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, R: np.ndarray, t: 
     return num / np.maximum(den, 1e-300)
 
 
+def cheirality_pose(E: np.ndarray, p1: np.ndarray, p2: np.ndarray, K: np.ndarray,
+                    mask: np.ndarray, distance: float = 50.0) -> tuple[np.ndarray, np.ndarray]:
+    """The (R, t) of ``E`` that ``cv2.recoverPose`` picks, without its per-point SVD.
+
+    Same rule (OpenCV's five-point.cpp): of the four decompositions (R1, t), (R2, t),
+    (R1, −t), (R2, −t) the one with most masked matches in front of both cameras and
+    closer than ``distance`` (|t| = 1) wins, the first on a tie. The depths come from
+    :func:`triangulate` (two-ray least squares) instead of a DLT per point: 0.4 ms instead
+    of ~12 ms on 1500 matches, the same choice wherever the counts are not within a
+    point or two of each other (checked on the initialisations of the precision sweep).
+    """
+    R1, R2, t = cv2.decomposeEssentialMat(np.ascontiguousarray(E, dtype=np.float64))
+    t = t.reshape(3)
+    m = np.asarray(mask).reshape(-1) != 0
+    best: tuple[int, np.ndarray, np.ndarray] | None = None
+    for R, tt in ((R1, t), (R2, t), (R1, -t), (R2, -t)):
+        with np.errstate(invalid="ignore"):
+            z1, z2 = triangulate(p1, p2, K, R, tt)
+            good = int(np.count_nonzero(m & (z1 > 0) & (z1 < distance) & (z2 > 0)
+                                        & (z2 < distance)))
+        if best is None or good > best[0]:
+            best = (good, R, tt)
+    assert best is not None
+    return best[1], best[2]
+
+
 def _geometry(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
               threshold_px: float, source: str) -> TwoViewGeometry:
     t = np.asarray(t, dtype=np.float64).reshape(3)
@@ -150,11 +176,11 @@ def two_view_candidates(
     """Relative-pose hypotheses of (N, 2) matches, best MSAC score first.
 
     Candidates: every essential matrix ``cv2.findEssentialMat`` returns (RANSAC at the
-    threshold and at a quarter of it, and MAGSAC; pose by ``cv2.recoverPose``'s cheirality
-    test) and every decomposition of the RANSAC homography
-    (``cv2.findHomography`` + ``cv2.decomposeHomographyMat``). The homography candidates
-    matter for near-planar views (a wall filling the image), where the five-point RANSAC
-    often settles on a wrong solution; the MSAC score over all matches ranks them.
+    threshold and at a quarter of it, and MAGSAC; pose by :func:`cheirality_pose`) and every
+    decomposition of the RANSAC homography (``cv2.findHomography`` +
+    ``cv2.decomposeHomographyMat``). The homography candidates matter for near-planar views
+    (a wall filling the image), where the five-point RANSAC often settles on a wrong
+    solution; the MSAC score over all matches ranks them.
     Empty when fewer than 5 matches.
     Convention: ``x2 = R·x1 + t`` (T_second_first), t unit length.
     """
@@ -180,8 +206,7 @@ def two_view_candidates(
         if E is None or mask is None:
             continue
         for k in range(E.shape[0] // 3):
-            _, R, t, _ = cv2.recoverPose(np.ascontiguousarray(E[3 * k : 3 * k + 3]), a, b, K,
-                                         mask=mask.copy())
+            R, t = cheirality_pose(E[3 * k : 3 * k + 3], a, b, K, mask)
             out.append(_geometry(a, b, K, R, t, ransac_threshold_px, "essential"))
     try:
         H, _ = cv2.findHomography(a, b, cv2.RANSAC, ransac_threshold_px,
