@@ -106,6 +106,10 @@ class OutputConfig:
         2.5, "warn (summary.json warnings, printed) when a tracked frame's RMSE exceeds "
         "this many times the median of its map's first 20 frames: a map that thins out "
         "drifts without a loss (docs/usage.md)", low=1.0)
+    scale_warn_ratio: float = option(
+        1.1, "warn (summary.json warnings, printed) when the window BAs' running product of "
+        "depth ratios (scale_drift) leaves [1/this, this]: the map's scale moved without a "
+        "loss (docs/usage.md)", low=1.0)
 
 
 @dataclass

@@ -211,6 +211,7 @@ def run_sequence(
     from flownorm_vo.datasets import DatasetOptions, open_dataset
     from flownorm_vo.output.base import SinkGroup
     from flownorm_vo.output.files import RunFolderSink
+    from flownorm_vo.output.health import scale_warning
     from flownorm_vo.output.progress import ProgressSink
     from flownorm_vo.system import System
 
@@ -293,6 +294,9 @@ def run_sequence(
             ds.close()
     summary = json.loads((out / "summary.json").read_text())
     summary.update(counters)
+    drift_warning = scale_warning(counters["scale_drift"], cfg.output.scale_warn_ratio)
+    if drift_warning:
+        summary["warnings"] = [*summary.get("warnings", []), drift_warning]
     if ds.ground_truth is not None and (out / "trajectory.txt").stat().st_size > 0:
         summary["metrics"] = _score(out, ds, cfg)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_plain))

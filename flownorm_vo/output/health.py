@@ -1,4 +1,5 @@
-"""A warning for a map that degrades without a loss: the tracking RMSE's rise.
+"""Warnings for a map that degrades without a loss: the tracking RMSE's rise, the scale's
+drift in the window bundle adjustments.
 
 A frame is declared lost only when its level-0 RMSE exceeds both ``tracking.lost_rmse``
 and ``lost_rmse_factor`` × the last frame's, so a map that thins out over several
@@ -11,6 +12,15 @@ loss) reach at most 2.65× (p95 2.10×); of the 67 that drift without a loss (AT
 32 pass 2.5× and 10 pass 3×. So the default ratio 2.5 (``output.rmse_warn_ratio``) warns
 on one good run in a hundred and on half the silent drifts; most of the others are scale
 collapses while turning at near standstill (p8), which ``scale_drift`` shows instead.
+
+:func:`scale_warning` reads summary.json's ``scale_drift`` (the running product of the
+depth ratios after / before each window BA,
+:func:`~flownorm_vo.backend.mapper.scale_drift_summary`). On the same 208 runs the product
+stays within ×1.049 of 1 on every run that tracks well (104 runs, p95 ×1.036); of the 63
+runs whose scale drifts by more than 10 % (the sweep's scale drift, segments of a fifth of
+the path) without a loss, 51 leave ×1.1, 46 of them with no RMSE warning. So the default
+``output.scale_warn_ratio`` 1.1 warns on none of the good runs and on four silent scale
+drifts in five.
 """
 
 from __future__ import annotations
@@ -24,6 +34,8 @@ from typing import Any
 START_FRAMES = 20
 #: the rise (RMSE / start) counted as a warning (``output.rmse_warn_ratio``)
 WARN_RATIO = 2.5
+#: the BAs' cumulative scale change counted as a warning (``output.scale_warn_ratio``)
+SCALE_WARN_RATIO = 1.1
 
 
 @dataclass
@@ -70,3 +82,17 @@ class RmseRise:
         return (f"tracking RMSE rose to {self.max_ratio:.1f}x its start on {self.frames_over} "
                 f"frames (first: frame {self.first_over}) without a loss: the map may have "
                 "degraded; check the trajectory (docs/usage.md, 'tracking_rmse')")
+
+
+def scale_warning(drift: dict[str, Any], ratio: float = SCALE_WARN_RATIO) -> str | None:
+    """One line when the window BAs moved the map's scale past ``ratio`` (either way) in
+    their running product (``drift``: summary.json's ``scale_drift``), else None."""
+    lo, hi = float(drift.get("cumulative_min", 1.0)), float(drift.get("cumulative_max", 1.0))
+    if lo >= 1.0 / ratio and hi <= ratio:
+        return None
+    first = next((int(kf) for kf, _, cum in drift.get("per_keyframe", [])
+                  if cum > ratio or cum < 1.0 / ratio), None)
+    where = f" (first past x{ratio:g} at keyframe {first})" if first is not None else ""
+    return (f"the window BAs changed the map's scale by x{lo:.2f} to x{hi:.2f}{where} "
+            "without a loss: the trajectory's scale may have drifted; check it "
+            "(docs/usage.md, 'scale_drift')")
