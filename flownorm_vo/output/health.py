@@ -92,7 +92,7 @@ def scale_warning(drift: dict[str, Any], ratio: float = SCALE_WARN_RATIO) -> str
         return None
     first = next((int(kf) for kf, _, cum in drift.get("per_keyframe", [])
                   if cum > ratio or cum < 1.0 / ratio), None)
-    where = f" (first past x{ratio:g} at keyframe {first})" if first is not None else ""
+    where = f" (first off by more than x{ratio:g} at keyframe {first})" if first is not None else ""
     return (f"the window BAs changed the map's scale by x{lo:.2f} to x{hi:.2f}{where} "
             "without a loss: the trajectory's scale may have drifted; check it "
             "(docs/usage.md, 'scale_drift')")
