@@ -184,8 +184,9 @@ class MappingConfig:
     ba_min_good: int = option(1, "fewest good residuals a point needs to stay", low=0)
     ba_lambda: float = option(1e-2, "starting LM damping of the BA", low=0.0)
     ba_parallel: bool = option(
-        False, "deterministic mode: linearise the window BA in numba's threads on all cores "
-        "(DSO multi-threads it too; slower on a busy machine); real-time mode keeps it on one")
+        True, "deterministic mode: linearise the window BA in numba's threads while a core "
+        "is spare (1-minute load; DSO multi-threads it too); the same bits either way; "
+        "real-time mode keeps it on one core")
     ba_step_stop: float = option(
         0.0, "the BA stops once an accepted step is below DSO's step thresholds times this "
         "factor (DSO setting_thOptIterations: 1.2; docs/backend.md); 0: off", low=0.0)

@@ -77,27 +77,39 @@ def test_linearize_kernel_matches_numpy_twin(fej: bool) -> None:
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-6 * (np.abs(b).max() + 1))
 
 
-def test_parallel_kernel_equals_serial_one() -> None:
-    """``linearize_window_parallel`` (point blocks in numba's threads) gives the serial
-    kernel's outputs up to the order of the floating-point sums, and ``linearize`` falls
-    back to the serial kernel while another thread holds the parallel one."""
+@pytest.mark.parametrize("with_jacobians", [True, False])
+def test_parallel_kernel_equals_serial_one_bit_for_bit(with_jacobians: bool,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """``linearize_window_parallel`` (point blocks in numba's threads) and the serial kernel
+    sum the same blocks in the same order: the same bits, so ``mapping.ba_parallel`` and
+    the machine's load never change a result; ``linearize`` takes the serial kernel while
+    another thread holds the parallel one or no core is spare."""
     import flownorm_vo.backend.window as window_mod
     from flownorm_vo.backend.linearize import linearize_window_parallel
 
     prob, _ = problem(5, F=4, n_per=50)
     prob.idepth *= np.random.default_rng(6).uniform(0.95, 1.05, prob.n_points)
     args = (prob.u, prob.v, prob.idepth, prob.host, prob.color, prob.weight, prob.img3,
-            prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0, True, prob.T_cw)
+            prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0, with_jacobians, prob.T_cw)
     ser = linearize_window(*args)
     par = linearize_window_parallel(*args)
     for a, b in zip(ser, par, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-9)
+        np.testing.assert_array_equal(a, b)
     assert (ser[0] == PAIR_IN).sum() > 100  # the window has real residuals
-    lin_p = linearize(prob, 9.0, True, parallel=True)
-    np.testing.assert_allclose(lin_p.H_rel, ser[2], rtol=1e-10, atol=1e-9)
+    calls: list[str] = []
+    monkeypatch.setattr(window_mod, "linearize_window_parallel",
+                        lambda *a: calls.append("parallel") or linearize_window_parallel(*a))
+    monkeypatch.setattr(window_mod, "spare_core", lambda: True)
+    lin_p = linearize(prob, 9.0, with_jacobians, parallel=True)
+    np.testing.assert_array_equal(lin_p.H_rel, ser[2])
+    assert calls == ["parallel"]
     with window_mod._PARALLEL:  # another thread is in the parallel kernel
-        lin_s = linearize(prob, 9.0, True, parallel=True)
-    np.testing.assert_array_equal(lin_s.H_rel, ser[2])  # the serial kernel, bit for bit
+        lin_s = linearize(prob, 9.0, with_jacobians, parallel=True)
+    monkeypatch.setattr(window_mod, "spare_core", lambda: False)  # a busy machine
+    lin_b = linearize(prob, 9.0, with_jacobians, parallel=True)
+    assert calls == ["parallel"]  # both took the serial kernel
+    np.testing.assert_array_equal(lin_s.H_rel, ser[2])
+    np.testing.assert_array_equal(lin_b.energy, ser[1])
 
 
 def test_outlier_threshold_marks_pairs() -> None:

@@ -9,6 +9,7 @@ import threading
 
 import pytest
 
+from flownorm_vo import priority
 from flownorm_vo.backend.mapper import MappingThread
 from flownorm_vo.priority import lower_thread_priority
 
@@ -72,3 +73,18 @@ def test_the_parallel_ba_is_kept_to_deterministic_mode() -> None:
             assert cfg.mapping.ba_parallel is True  # the run's config itself is untouched
         finally:
             system.finish()
+
+
+@pytest.mark.parametrize(("load", "cores", "spare"), [
+    (1.0, 2, True),    # only this process: the second core is idle
+    (1.4, 2, True),
+    (2.2, 2, False),   # two busy processes on two cores
+    (3.0, 4, True),
+    (3.8, 4, False),
+    (0.0, 1, False),   # one core: nothing to spread over
+])
+def test_spare_core_reads_the_load_against_the_cores(load: float, cores: int, spare: bool,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(priority.os, "getloadavg", lambda: (load, load, load))
+    monkeypatch.setattr(priority.os, "sched_getaffinity", lambda pid: set(range(cores)))
+    assert priority.spare_core() is spare

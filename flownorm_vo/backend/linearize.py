@@ -300,19 +300,23 @@ def linearize_window(
     pair (h, t) ``Σ J_relᵀ W J_rel`` and ``Σ J_relᵀ W r``; per point ``Σ W j_ρ²``,
     ``Σ W j_ρ r``; per pair ``Σ J_relᵀ W j_ρ`` — only for IN pairs and only when
     ``with_jacobians`` (else zeros).
+
+    The sums run over :data:`CHUNKS` blocks of points added in a fixed order, as in
+    :func:`linearize_window_parallel`: both kernels give the same bits, so whether the
+    BA uses threads (``mapping.ba_parallel``, the machine's load) never changes a result.
     """
     n = pu.shape[0]
     F = T_cw.shape[0]
     state, energy, H_dd, b_d, H_fd = _point_outputs(n, F)
-    H_rel = np.zeros((F, F, NF, NF))
-    b_rel = np.zeros((F, F, NF))
+    H_part = np.zeros((CHUNKS, F, F, NF, NF))
+    b_part = np.zeros((CHUNKS, F, F, NF))
     T_rel = relative_poses(T_cw)
     T_rl = relative_poses(T_lin)
-    _linearize_points(0, n, pu, pv, idepth, host, color, weight, img3, T_rel, T_rl, aff,
-                      energy_th, cam, huber, with_jacobians, state, energy, H_rel, b_rel,
-                      H_dd, b_d, H_fd)
-    if with_jacobians:
-        _symmetrize(H_rel)
+    for c in range(CHUNKS):
+        _linearize_points(c * n // CHUNKS, (c + 1) * n // CHUNKS, pu, pv, idepth, host, color,
+                          weight, img3, T_rel, T_rl, aff, energy_th, cam, huber,
+                          with_jacobians, state, energy, H_part[c], b_part[c], H_dd, b_d, H_fd)
+    H_rel, b_rel = _sum_chunks(H_part, b_part, with_jacobians)
     return state, energy, H_rel, b_rel, H_dd, b_d, H_fd
 
 
@@ -336,10 +340,9 @@ def linearize_window_parallel(
     """:func:`linearize_window` over :data:`CHUNKS` blocks of points in numba's threads.
 
     Each block sums into its own ``H_rel`` / ``b_rel``; the blocks are added in a fixed
-    order, so the result does not depend on the number of threads (it differs from the
-    serial kernel's only by the order of the floating-point sums). Not re-entrant across
-    Python threads (numba's workqueue layer): :func:`.window.linearize` takes it only
-    when no other thread is in it.
+    order, so the result does not depend on the number of threads and equals the serial
+    kernel's bit for bit. Not re-entrant across Python threads (numba's workqueue layer):
+    :func:`.window.linearize` takes it only when no other thread is in it.
     """
     n = pu.shape[0]
     F = T_cw.shape[0]
@@ -352,14 +355,22 @@ def linearize_window_parallel(
         _linearize_points(c * n // CHUNKS, (c + 1) * n // CHUNKS, pu, pv, idepth, host, color,
                           weight, img3, T_rel, T_rl, aff, energy_th, cam, huber,
                           with_jacobians, state, energy, H_part[c], b_part[c], H_dd, b_d, H_fd)
-    H_rel = np.zeros((F, F, NF, NF))
-    b_rel = np.zeros((F, F, NF))
-    for c in range(CHUNKS):
+    H_rel, b_rel = _sum_chunks(H_part, b_part, with_jacobians)
+    return state, energy, H_rel, b_rel, H_dd, b_d, H_fd
+
+
+@njit(cache=True, nogil=True)
+def _sum_chunks(H_part: np.ndarray, b_part: np.ndarray, with_jacobians: bool
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The blocks' pair sums added in block order (the lower triangles filled after)."""
+    H_rel = np.zeros(H_part.shape[1:])
+    b_rel = np.zeros(b_part.shape[1:])
+    for c in range(H_part.shape[0]):
         H_rel += H_part[c]
         b_rel += b_part[c]
     if with_jacobians:
         _symmetrize(H_rel)
-    return state, energy, H_rel, b_rel, H_dd, b_d, H_fd
+    return H_rel, b_rel
 
 
 @njit(cache=True, nogil=True)

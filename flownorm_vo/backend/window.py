@@ -28,6 +28,7 @@ from flownorm_vo.backend.linearize import (
 )
 from flownorm_vo.config import MappingConfig
 from flownorm_vo.frontend.pattern import GRADIENT_WEIGHT_C, PATTERN, host_pattern
+from flownorm_vo.priority import spare_core
 from flownorm_vo.state import ActivePoints
 
 #: DSO's initial frameEnergyTH: 8 pattern pixels × 8².
@@ -259,8 +260,9 @@ def linearize(
 ) -> Linearization:
     """Residuals (and normal-equation pieces) at the given or the problem's state, the
     Jacobians at :func:`lin_poses` (first estimates of the frames in ``prob.T_fej``).
-    ``parallel``: in numba's threads (``linearize_window_parallel``) unless another Python
-    thread is in that kernel already (then the serial one).
+    ``parallel``: in numba's threads (``linearize_window_parallel``) while a core is spare
+    (:func:`~flownorm_vo.priority.spare_core`) and no other Python thread is in that kernel;
+    else the serial one. Both give the same bits.
 
     ``total_energy`` = Σ pair energies (OOB and outlier pairs at their threshold) + affine
     prior ``Σ_f w_A (A_f − A°_f)² + w_B (B_f − B°_f)²``.
@@ -271,7 +273,7 @@ def linearize(
     T_lin = lin_poses(prob, T_cw)
     args = (prob.u, prob.v, idepth, prob.host, prob.color, prob.weight, prob.img3, T_cw, aff,
             prob.energy_th, prob.cam, huber, with_jacobians, T_lin)
-    if parallel and _PARALLEL.acquire(blocking=False):
+    if parallel and spare_core() and _PARALLEL.acquire(blocking=False):
         try:
             out = linearize_window_parallel(*args)
         finally:
