@@ -185,7 +185,7 @@ class MappingConfig:
     ba_lambda: float = option(1e-2, "starting LM damping of the BA", low=0.0)
     ba_parallel: bool = option(
         True, "deterministic mode: linearise the window BA in numba's threads while a core "
-        "is spare (1-minute load; DSO multi-threads it too); the same bits either way; "
+        "is idle (runnable threads now; DSO multi-threads it too); the same bits either way; "
         "real-time mode keeps it on one core")
     ba_step_stop: float = option(
         0.0, "the BA stops once an accepted step is below DSO's step thresholds times this "

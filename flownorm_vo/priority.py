@@ -37,18 +37,27 @@ def lower_thread_priority(steps: int) -> bool:
     return True
 
 
-def spare_core(own_threads: float = 1.0) -> bool:
-    """True when the machine's 1-minute load, less this process's ``own_threads`` busy
-    thread(s), leaves at least one of the usable cores idle (Unix load averages;
-    elsewhere False). The window BA then spreads its linearisation over numba's threads;
-    on a busy machine those threads would wait for cores (mapping 112 against 63 ms per
-    frame with two sweep workers beside it, docs/results.md)."""
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):
-        return False
+def spare_core() -> bool:
+    """True when a usable core is idle right now, besides the calling thread: the count of
+    runnable threads the kernel reports (``/proc/loadavg``, the caller included) is below
+    the number of usable cores. Elsewhere the 1-minute load average stands in (this
+    process's thread counted as one). The window BA then spreads its linearisation over
+    numba's threads; on a busy machine those threads would wait for cores (mapping 112
+    against 63 ms per frame with two sweep workers beside it, docs/results.md). Whatever
+    it answers, the BA's result is the same (docs/backend.md)."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:
         cores = os.cpu_count() or 1
-    return cores >= 2 and load - own_threads <= cores - 1.5
+    if cores < 2:
+        return False
+    try:
+        with open("/proc/loadavg") as f:
+            running = int(f.read().split()[3].split("/")[0])
+        return running <= cores - 1
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.getloadavg()[0] - 1.0 <= cores - 1.5
+    except (AttributeError, OSError):
+        return False

@@ -4,6 +4,7 @@ caller's, and its bundle adjustment stays on one core."""
 from __future__ import annotations
 
 import os
+import pathlib
 import sys
 import threading
 
@@ -75,16 +76,32 @@ def test_the_parallel_ba_is_kept_to_deterministic_mode() -> None:
             system.finish()
 
 
-@pytest.mark.parametrize(("load", "cores", "spare"), [
-    (1.0, 2, True),    # only this process: the second core is idle
-    (1.4, 2, True),
-    (2.2, 2, False),   # two busy processes on two cores
-    (3.0, 4, True),
-    (3.8, 4, False),
-    (0.0, 1, False),   # one core: nothing to spread over
+@pytest.mark.parametrize(("running", "cores", "spare"), [
+    (1, 2, True),    # only the caller runs: the second core is idle
+    (2, 2, False),   # one more runnable thread: both cores busy
+    (3, 4, True),
+    (4, 4, False),
+    (1, 1, False),   # one core: nothing to spread over
 ])
-def test_spare_core_reads_the_load_against_the_cores(load: float, cores: int, spare: bool,
-                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(priority.os, "getloadavg", lambda: (load, load, load))
+def test_spare_core_counts_runnable_threads_against_cores(
+        running: int, cores: int, spare: bool, monkeypatch: pytest.MonkeyPatch,
+        tmp_path: pathlib.Path) -> None:
+    fake = tmp_path / "loadavg"
+    fake.write_text(f"0.50 0.40 0.30 {running}/321 4242\n")
+    real_open = open
+    monkeypatch.setattr("builtins.open",
+                        lambda f, *a, **k: real_open(fake if f == "/proc/loadavg" else f, *a, **k))
     monkeypatch.setattr(priority.os, "sched_getaffinity", lambda pid: set(range(cores)))
+    assert priority.spare_core() is spare
+
+
+@pytest.mark.parametrize(("load", "spare"), [(1.2, True), (2.2, False)])
+def test_spare_core_falls_back_to_the_load_average(load: float, spare: bool,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_proc(f: str, *a: object, **k: object) -> None:
+        raise OSError("no /proc here")
+
+    monkeypatch.setattr("builtins.open", no_proc)
+    monkeypatch.setattr(priority.os, "getloadavg", lambda: (load, load, load))
+    monkeypatch.setattr(priority.os, "sched_getaffinity", lambda pid: {0, 1})
     assert priority.spare_core() is spare
