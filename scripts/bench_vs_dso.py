@@ -1,8 +1,8 @@
 """Speed and accuracy beside the original DSO on the same rendered 640×480 sequences (#16).
 
     python scripts/bench_vs_dso.py --dso /path/to/dso_dataset [SEQUENCE ...]
-        [--render 3] [--rounds 1] [--runs dso-cpp dso flownorm flownorm-rt dso-mt
-        flownorm-mt] [--out DIR]
+        [--render 3] [--rounds 1] [--runs dso-cpp dso flownorm flownorm-rt dso-st
+        flownorm-st] [--out DIR]
 
 Without SEQUENCE folders the first ``--render`` sequences of
 configs/experiments/precision_sweep.yaml are rendered (cached in OUT/datasets). Per sequence
@@ -59,10 +59,10 @@ from flownorm_vo.trajectory import read_tum
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "configs" / "experiments" / "precision_sweep.yaml"
-RUNS = ("dso-cpp", "dso", "flownorm", "flownorm-rt", "dso-mt", "flownorm-mt")
+RUNS = ("dso-cpp", "dso", "flownorm", "flownorm-rt", "dso-st", "flownorm-st")
 LABELS = {"dso-cpp": "DSO C++", "dso": "ours dso", "flownorm": "ours flownorm",
-          "flownorm-rt": "ours flownorm realtime", "dso-mt": "ours dso, BA on all cores",
-          "flownorm-mt": "ours flownorm, BA on all cores"}
+          "flownorm-rt": "ours flownorm realtime", "dso-st": "ours dso, BA on one core",
+          "flownorm-st": "ours flownorm, BA on one core"}
 DEFAULT_RUNS = ("dso-cpp", "dso", "flownorm", "flownorm-rt")
 
 
@@ -94,12 +94,14 @@ def run_dso(binary: Path, seq: Path, out: Path, timeout_s: float) -> dict[str, A
 def run_ours(method: str, seq: Path, out: Path, timeout_s: float,
              extra: list[str] | None = None) -> dict[str, Any]:
     """One flownorm-vo run in a child process (the CLI), scored by its own summary.json.
-    ``METHOD-rt``: real-time mode; ``METHOD-mt``: the BA linearised on all cores."""
+    Defaults otherwise (the BA takes numba's threads while a core is idle);
+    ``METHOD-rt``: real-time mode; ``METHOD-st``: ``mapping.ba_parallel=false`` (the BA
+    on one core: the same results, the serial speed)."""
     realtime = method.endswith("-rt")
-    parallel = method.endswith("-mt")
-    sets = [f"method={method.removesuffix('-rt').removesuffix('-mt')}",
+    serial = method.endswith("-st")
+    sets = [f"method={method.removesuffix('-rt').removesuffix('-st')}",
             f"system.mode={'realtime' if realtime else 'deterministic'}",
-            f"mapping.ba_parallel={'true' if parallel else 'false'}", *(extra or [])]
+            *(["mapping.ba_parallel=false"] if serial else []), *(extra or [])]
     args = [sys.executable, "-m", "flownorm_vo.cli", "run", str(seq), "--out", str(out),
             "--no-progress", *[a for s in sets for a in ("--set", s)]]
     out.mkdir(parents=True, exist_ok=True)
@@ -141,7 +143,7 @@ def main() -> None:
                     help="without SEQUENCE: render this many sequences of the precision sweep")
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--runs", nargs="+", default=list(DEFAULT_RUNS), choices=RUNS,
-                    help="-mt: deterministic with mapping.ba_parallel=true")
+                    help="-st: deterministic with mapping.ba_parallel=false")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: temp)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
     ap.add_argument("--json", type=Path, help="also write every run's numbers here")
