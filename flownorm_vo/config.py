@@ -211,6 +211,11 @@ class MappingConfig:
         "linearised at the prior's linearisation point (keeps the gauge null space)"
     )
 
+    def on_one_core(self) -> MappingConfig:
+        """This config with the BA kept on one core (real-time mode: the mapping thread
+        shares the machine with tracking)."""
+        return dataclasses.replace(self, ba_parallel=False)
+
 
 @dataclass
 class FlowConfig:

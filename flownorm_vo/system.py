@@ -27,7 +27,6 @@ import logging
 import math
 import threading
 import time
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -75,7 +74,7 @@ class System:
             raise ValueError(f"method {self.method!r} needs a flow source")
         self.realtime = cfg.system.mode == "realtime"
         self.sink = sinks or Sink()
-        mapping = replace(cfg.mapping, ba_parallel=cfg.mapping.ba_parallel and not self.realtime)
+        mapping = cfg.mapping.on_one_core() if self.realtime else cfg.mapping
         self.mapper = Mapper(mapping, self.K, self.width, self.height, cfg.seed)
         self.shells: list[FrameShell] = []
         self.keyframes_all: list[Keyframe] = []  # every keyframe ever made (poses refined by BA)
