@@ -381,3 +381,20 @@ def test_window_ba_reports_the_scale_change_it_makes() -> None:
     s = scale_drift_summary([(10, 1.0), (20, 0.5), (30, 1.5)])
     assert s["per_keyframe"][-1] == [30, 1.5, 0.75]
     assert (s["cumulative_min"], s["cumulative_max"], s["largest_step"]) == (0.5, 1.0, 2.0)
+
+
+def test_img3_stack_is_reused_for_the_same_pyramids_only() -> None:
+    from types import SimpleNamespace
+
+    from flownorm_vo.backend.window import Img3Stack
+
+    rng = np.random.default_rng(3)
+    pyrs = [SimpleNamespace(img3=[rng.random((6, 8, 3), dtype=np.float32)]) for _ in range(3)]
+    cache = Img3Stack()
+    a = cache.get(pyrs[:2])
+    assert a.shape == (2, 6, 8, 3) and np.array_equal(a[1], pyrs[1].img3[0])
+    assert cache.get(list(pyrs[:2])) is a  # the same pyramids: the same copy
+    b = cache.get([pyrs[0], pyrs[2]])  # another window: a new stack
+    assert b is not a and np.array_equal(b[1], pyrs[2].img3[0])
+    c = cache.get([pyrs[2], pyrs[0]])  # order matters
+    assert np.array_equal(c[0], pyrs[2].img3[0])

@@ -51,6 +51,7 @@ from flownorm_vo.backend.marginalize import (
 from flownorm_vo.backend.schur import accumulate_frames, back_substitute, schur_complement
 from flownorm_vo.backend.window import (
     BASettings,
+    Img3Stack,
     Linearization,
     WindowProblem,
     build_window,
@@ -339,6 +340,7 @@ class WindowBA:
         # the last optimised problem (frame ids, problem, surviving points): the next
         # marginalisation reuses its host patterns and stacked images when nothing changed
         self._last_problem: tuple[list[int], WindowProblem, np.ndarray] | None = None
+        self._images = Img3Stack()  # the window's stacked images, shared by its problems
 
     @staticmethod
     def _prior_mean(kf: Any) -> np.ndarray:
@@ -376,7 +378,7 @@ class WindowBA:
         th = np.array([self.energy_th[i] for i in ids])
         aff_prior = np.stack([self.aff_prior.get(kf.frame_index, self._prior_mean(kf))
                               for kf in frames]).astype(np.float64)
-        prob, _ = build_window(frames, self.K, th, aff_prior)
+        prob, _ = build_window(frames, self.K, th, aff_prior, self._images)
         return prob
 
     def marginalize_frame(self, window: list[Any], victim: Any, fej: bool = True) -> bool:
@@ -442,7 +444,7 @@ class WindowBA:
         th = np.array([self.energy_th[i] for i in ids])
         aff_prior = np.stack([self.aff_prior.get(kf.frame_index, self._prior_mean(kf))
                               for kf in frames]).astype(np.float64)
-        prob, kept = build_window(proxies, self.K, th, aff_prior)
+        prob, kept = build_window(proxies, self.K, th, aff_prior, self._images)
         if s.fej and self.prior.n_frames:
             prob.T_fej = fej_poses(self.prior, ids)
         lin = linearize(prob, s.huber, True, parallel=s.parallel)
@@ -476,7 +478,7 @@ class WindowBA:
         th = np.array([self.energy_th.get(kf.frame_index, 0.0) for kf in window])
         th[fresh] = 8.0 * 8.0 * 8.0
         prior = np.stack([self.aff_prior[kf.frame_index] for kf in window])
-        prob, kept = build_window(window, self.K, th, prior)
+        prob, kept = build_window(window, self.K, th, prior, self._images)
         t1 = time.perf_counter()
         term = None
         if s.marginalize and self.prior.n_frames:

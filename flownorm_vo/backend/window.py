@@ -157,14 +157,33 @@ class WindowProblem:
 
 def host_patterns(pyr: Any, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray,
                                                                   np.ndarray]:
-    """(color (N, 8), weight (N, 8), valid (N,)) of host pixels (u, v) on level 0 of ``pyr``."""
+    """(color (N, 8), weight (N, 8), valid (N,)) of host pixels (u, v) on level 0 of ``pyr``
+    (the gradients read in place from ``img3``, not copied out per call)."""
     img3 = pyr.img3[0]
     c, w, _, valid = host_pattern(
-        np.ascontiguousarray(pyr.images[0], np.float32),
-        np.ascontiguousarray(img3[:, :, 1]), np.ascontiguousarray(img3[:, :, 2]),
+        np.ascontiguousarray(pyr.images[0], np.float32), img3[:, :, 1], img3[:, :, 2],
         u.astype(np.float32), v.astype(np.float32), PATTERN, GRADIENT_WEIGHT_C,
     )
     return c.astype(np.float64), w.astype(np.float64), valid
+
+
+class Img3Stack:
+    """The level-0 ``[I, dx, dy]`` images of a list of keyframes stacked (F, H, W, 3),
+    kept while the same pyramids (by identity, in order) are asked for again: a window's
+    BA and its marginalisations then share one copy (26 MB for 7 keyframes at 640×480)."""
+
+    def __init__(self) -> None:
+        self._pyramids: tuple[Any, ...] = ()
+        self._stack: np.ndarray | None = None
+
+    def get(self, pyramids: list[Any]) -> np.ndarray:
+        if self._stack is not None and len(pyramids) == len(self._pyramids) and all(
+                a is b for a, b in zip(pyramids, self._pyramids, strict=True)):
+            return self._stack
+        self._pyramids, self._stack = (), None  # the old copy goes before the new is made
+        stack = np.stack([p.img3[0] for p in pyramids])
+        self._pyramids, self._stack = tuple(pyramids), stack
+        return stack
 
 
 def build_window(
@@ -172,14 +191,18 @@ def build_window(
     K: np.ndarray,
     energy_th: np.ndarray | None = None,
     aff_prior: np.ndarray | None = None,
+    images: Img3Stack | None = None,
 ) -> tuple[WindowProblem, list[np.ndarray]]:
     """A :class:`WindowProblem` from keyframes (``T_world_cam``, ``affine``, ``pyramid``,
     ``active``); returns it and, per keyframe, the indices of its points that entered
-    (points whose pattern leaves the host image are left out)."""
+    (points whose pattern leaves the host image are left out). ``images``: a stack kept
+    by the caller, reused when the keyframes' pyramids are the same."""
     F = len(keyframes)
     T_cw = np.stack([np.linalg.inv(kf.T_world_cam) for kf in keyframes])
     aff = np.stack([np.asarray(kf.affine, np.float64) for kf in keyframes])
-    img3 = np.stack([kf.pyramid.img3[0] for kf in keyframes])
+    pyramids = [kf.pyramid for kf in keyframes]
+    img3 = images.get(pyramids) if images is not None else np.stack(
+        [p.img3[0] for p in pyramids])
     us, vs, ds, hs, cs, ws, kept = [], [], [], [], [], [], []
     for f, kf in enumerate(keyframes):
         a = kf.active
