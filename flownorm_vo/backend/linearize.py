@@ -306,12 +306,7 @@ def linearize_window(
     BA uses threads (``mapping.ba_parallel``, the machine's load) never changes a result.
     """
     n = pu.shape[0]
-    F = T_cw.shape[0]
-    state, energy, H_dd, b_d, H_fd = _point_outputs(n, F)
-    H_part = np.zeros((CHUNKS, F, F, NF, NF))
-    b_part = np.zeros((CHUNKS, F, F, NF))
-    T_rel = relative_poses(T_cw)
-    T_rl = relative_poses(T_lin)
+    state, energy, H_dd, b_d, H_fd, H_part, b_part, T_rel, T_rl = _window_buffers(n, T_cw, T_lin)
     for c in range(CHUNKS):
         _linearize_points(c * n // CHUNKS, (c + 1) * n // CHUNKS, pu, pv, idepth, host, color,
                           weight, img3, T_rel, T_rl, aff, energy_th, cam, huber,
@@ -345,18 +340,28 @@ def linearize_window_parallel(
     :func:`.window.linearize` takes it only when no other thread is in it.
     """
     n = pu.shape[0]
-    F = T_cw.shape[0]
-    state, energy, H_dd, b_d, H_fd = _point_outputs(n, F)
-    H_part = np.zeros((CHUNKS, F, F, NF, NF))
-    b_part = np.zeros((CHUNKS, F, F, NF))
-    T_rel = relative_poses(T_cw)
-    T_rl = relative_poses(T_lin)
+    state, energy, H_dd, b_d, H_fd, H_part, b_part, T_rel, T_rl = _window_buffers(n, T_cw, T_lin)
     for c in prange(CHUNKS):
         _linearize_points(c * n // CHUNKS, (c + 1) * n // CHUNKS, pu, pv, idepth, host, color,
                           weight, img3, T_rel, T_rl, aff, energy_th, cam, huber,
                           with_jacobians, state, energy, H_part[c], b_part[c], H_dd, b_d, H_fd)
     H_rel, b_rel = _sum_chunks(H_part, b_part, with_jacobians)
     return state, energy, H_rel, b_rel, H_dd, b_d, H_fd
+
+
+@njit(cache=True, nogil=True)
+def _window_buffers(n: int, T_cw: np.ndarray, T_lin: np.ndarray) -> tuple[
+        np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+        np.ndarray, np.ndarray]:
+    """What both window kernels start from: the zeroed per-pair and per-point outputs
+    (:func:`_point_outputs`), the blocks' ``H`` / ``b`` sums, and the relative poses at the
+    state and at the Jacobians' poses."""
+    F = T_cw.shape[0]
+    state, energy, H_dd, b_d, H_fd = _point_outputs(n, F)
+    H_part = np.zeros((CHUNKS, F, F, NF, NF))
+    b_part = np.zeros((CHUNKS, F, F, NF))
+    return (state, energy, H_dd, b_d, H_fd, H_part, b_part, relative_poses(T_cw),
+            relative_poses(T_lin))
 
 
 @njit(cache=True, nogil=True)

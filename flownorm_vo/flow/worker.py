@@ -103,14 +103,14 @@ class FlowWorker:
             kept: deque[Any] = deque()
             images: dict[int, np.ndarray] = {}
             for task in self._tasks:  # frames not started yet are stale: cancel them
-                was_cancelled = task is not _STOP and task[0] == "frame" and task[4].cancelled()
-                if task is not _STOP and task[0] == "frame" and (
-                        was_cancelled or task[4].cancel()):
+                kind = None if task is _STOP else task[0]
+                counted = kind == "frame" and task[4].cancelled()  # by wait(), counted there
+                if kind == "frame" and (counted or task[4].cancel()):
                     # no _remember here: that could push out the features of a frame the
                     # worker is busy on, promoted after it in the list
                     images[task[1]] = task[2]
-                    self.cancelled += not was_cancelled  # wait() counted its own
-                elif task is not _STOP and task[0] == "promote" and task[1] in images:
+                    self.cancelled += not counted
+                elif kind == "promote" and task[1] in images:
                     kept.append(("promote", task[1], images[task[1]], None, None))
                 else:
                     kept.append(task)
