@@ -60,13 +60,13 @@ def test_linearize_kernel_matches_numpy_twin(fej: bool) -> None:
         for f in range(prob.n_frames):
             T_lin[f] = se3_exp(np.r_[rng.normal(0, 0.02, 3), rng.normal(0, 0.01, 3)]) @ T_lin[f]
     out = linearize_window(prob.u, prob.v, prob.idepth, prob.host, prob.color, prob.weight,
-                           prob.img3, prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0, True,
-                           T_lin)
+                           prob.img3, prob.image_indices(), prob.T_cw, prob.aff, prob.energy_th,
+                           prob.cam, 9.0, True, T_lin)
     twin = lin_ref.linearize_window(prob, 9.0, T_lin=T_lin if fej else None)
     if fej:  # the Jacobians moved, the residuals (energies, states) did not
         plain = linearize_window(prob.u, prob.v, prob.idepth, prob.host, prob.color,
-                                 prob.weight, prob.img3, prob.T_cw, prob.aff, prob.energy_th,
-                                 prob.cam, 9.0, True, prob.T_cw)
+                                 prob.weight, prob.img3, prob.image_indices(), prob.T_cw,
+                                 prob.aff, prob.energy_th, prob.cam, 9.0, True, prob.T_cw)
         assert (plain[0] == out[0]).all()
         np.testing.assert_array_equal(plain[1], out[1])
         assert np.abs(plain[2] - out[2]).max() > 1e-3 * np.abs(plain[2]).max()
@@ -90,7 +90,8 @@ def test_parallel_kernel_equals_serial_one_bit_for_bit(with_jacobians: bool,
     prob, _ = problem(5, F=4, n_per=50)
     prob.idepth *= np.random.default_rng(6).uniform(0.95, 1.05, prob.n_points)
     args = (prob.u, prob.v, prob.idepth, prob.host, prob.color, prob.weight, prob.img3,
-            prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0, with_jacobians, prob.T_cw)
+            prob.image_indices(), prob.T_cw, prob.aff, prob.energy_th, prob.cam, 9.0,
+            with_jacobians, prob.T_cw)
     ser = linearize_window(*args)
     par = linearize_window_parallel(*args)
     for a, b in zip(ser, par, strict=True):
@@ -383,18 +384,35 @@ def test_window_ba_reports_the_scale_change_it_makes() -> None:
     assert (s["cumulative_min"], s["cumulative_max"], s["largest_step"]) == (0.5, 1.0, 2.0)
 
 
-def test_img3_stack_is_reused_for_the_same_pyramids_only() -> None:
+def test_img3_stack_copies_each_keyframe_image_once() -> None:
+    """The window's images live in one buffer: a pyramid's image is copied in when first
+    asked for and kept while one of the last two requests names it; problems index it."""
     from types import SimpleNamespace
 
     from flownorm_vo.backend.window import Img3Stack
 
     rng = np.random.default_rng(3)
-    pyrs = [SimpleNamespace(img3=[rng.random((6, 8, 3), dtype=np.float32)]) for _ in range(3)]
+    pyrs = [SimpleNamespace(img3=[rng.random((6, 8, 3), dtype=np.float32)]) for _ in range(7)]
     cache = Img3Stack()
-    a = cache.get(pyrs[:2])
-    assert a.shape == (2, 6, 8, 3) and np.array_equal(a[1], pyrs[1].img3[0])
-    assert cache.get(list(pyrs[:2])) is a  # the same pyramids: the same copy
-    b = cache.get([pyrs[0], pyrs[2]])  # another window: a new stack
-    assert b is not a and np.array_equal(b[1], pyrs[2].img3[0])
-    c = cache.get([pyrs[2], pyrs[0]])  # order matters
-    assert np.array_equal(c[0], pyrs[2].img3[0])
+
+    def check(buf: np.ndarray, index: np.ndarray, asked: list) -> None:
+        assert len(set(index.tolist())) == len(asked)
+        for k, p in zip(index, asked, strict=True):
+            assert np.array_equal(buf[k], p.img3[0])
+
+    buf, idx = cache.get(pyrs[:3])
+    check(buf, idx, pyrs[:3])
+    buf[idx[0]] += 1.0  # marks the copy: a later request of pyrs[0] must not copy again
+    buf2, idx2 = cache.get([pyrs[2], pyrs[0]])  # a subset in another order: no copies
+    assert buf2 is buf and idx2.tolist() == [idx[2], idx[0]]
+    assert np.array_equal(buf[idx[0]], pyrs[0].img3[0] + 1.0)
+    buf3, idx3 = cache.get([pyrs[0], pyrs[2], pyrs[3]])  # pyrs[1] in neither of the last
+    assert idx3.tolist() == [idx[0], idx[2], idx[1]]  # two requests: its entry is reused
+    check(buf3, idx3[2:], pyrs[3:4])
+    buf4, idx4 = cache.get(pyrs[2:7])  # more than the buffer holds: it grows, keeping all
+    check(buf4, idx4, pyrs[2:7])
+    assert idx4[:2].tolist() == [idx[2], idx[1]] and buf4.shape[0] >= 6
+    assert np.array_equal(buf4[idx[0]], pyrs[0].img3[0] + 1.0)  # pyrs[0]: last request
+    big = [SimpleNamespace(img3=[np.ones((4, 5, 3), np.float32)])]
+    buf5, idx5 = cache.get(big)  # another image size starts afresh
+    check(buf5, idx5, big)

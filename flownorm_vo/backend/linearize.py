@@ -33,8 +33,8 @@ and counted at the threshold energy. OOB pairs are counted at the threshold too,
 step cannot lower the energy by pushing points out of view.
 
 Convention:
-    level-0 intrinsics ``cam = (fx, fy, cx, cy)``; images ``img3[f]`` = (H, W, 3) float32
-    [I, dx, dy] of keyframe slot f; poses ``T_cw`` (F, 4, 4) float64 world→camera;
+    level-0 intrinsics ``cam = (fx, fy, cx, cy)``; images ``img3[img_index[f]]`` = (H, W, 3)
+    float32 [I, dx, dy] of keyframe slot f; poses ``T_cw`` (F, 4, 4) float64 world→camera;
     ``aff`` (F, 2) float64 absolute (A, B) with I_frame ≈ exp(A)·I_first + B.
 """
 
@@ -158,7 +158,8 @@ def _sample_pattern(img3: np.ndarray, pk: np.ndarray, sk: np.ndarray) -> bool:
 @njit(cache=True, nogil=True, error_model="numpy")
 def _linearize_points(
     p0: int, p1: int, pu: np.ndarray, pv: np.ndarray, idepth: np.ndarray, host: np.ndarray,
-    color: np.ndarray, weight: np.ndarray, img3: np.ndarray, T_rel: np.ndarray,
+    color: np.ndarray, weight: np.ndarray, img3: np.ndarray, img_index: np.ndarray,
+    T_rel: np.ndarray,
     T_rl: np.ndarray, aff: np.ndarray, energy_th: np.ndarray, cam: np.ndarray, huber: float,
     with_jacobians: bool, state: np.ndarray, energy: np.ndarray, H_rel: np.ndarray,
     b_rel: np.ndarray, H_dd: np.ndarray, b_d: np.ndarray, H_fd: np.ndarray,
@@ -197,7 +198,7 @@ def _linearize_points(
             th = max(energy_th[h], energy_th[t])
             if not (rho > 0.0 and _project_pattern(pu[p], pv[p], rho, RKi, tt, cam, wid, hgt,
                                                    pk)
-                    and _sample_pattern(img3[t], pk, sk)):
+                    and _sample_pattern(img3[img_index[t]], pk, sk)):
                 state[p, t] = PAIR_OOB
                 energy[p, t] = th
                 continue
@@ -274,6 +275,7 @@ def linearize_window(
     color: np.ndarray,
     weight: np.ndarray,
     img3: np.ndarray,
+    img_index: np.ndarray,
     T_cw: np.ndarray,
     aff: np.ndarray,
     energy_th: np.ndarray,
@@ -286,7 +288,8 @@ def linearize_window(
 
     pu, pv, idepth: (N,) float64 host pixels and inverse depths; host: (N,) int64 slot;
     color, weight: (N, 8) float64 host pattern intensities and gradient weights; img3:
-    (F, H, W, 3) float32; T_cw (F, 4, 4); aff (F, 2); energy_th (F,) per-frame thresholds.
+    (C, H, W, 3) float32 images, keyframe slot f's at ``img3[img_index[f]]``; T_cw (F, 4, 4);
+    aff (F, 2); energy_th (F,) per-frame thresholds.
 
     ``T_lin`` (F, 4, 4): the poses at which the *geometric* Jacobians are evaluated
     (first-estimate Jacobians, DSO's ``PRE_RTll_0``/``PRE_tTll_0``): the pose and inverse
@@ -309,7 +312,7 @@ def linearize_window(
     state, energy, H_dd, b_d, H_fd, H_part, b_part, T_rel, T_rl = _window_buffers(n, T_cw, T_lin)
     for c in range(CHUNKS):
         _linearize_points(c * n // CHUNKS, (c + 1) * n // CHUNKS, pu, pv, idepth, host, color,
-                          weight, img3, T_rel, T_rl, aff, energy_th, cam, huber,
+                          weight, img3, img_index, T_rel, T_rl, aff, energy_th, cam, huber,
                           with_jacobians, state, energy, H_part[c], b_part[c], H_dd, b_d, H_fd)
     H_rel, b_rel = _sum_chunks(H_part, b_part, with_jacobians)
     return state, energy, H_rel, b_rel, H_dd, b_d, H_fd
@@ -324,6 +327,7 @@ def linearize_window_parallel(
     color: np.ndarray,
     weight: np.ndarray,
     img3: np.ndarray,
+    img_index: np.ndarray,
     T_cw: np.ndarray,
     aff: np.ndarray,
     energy_th: np.ndarray,
@@ -343,7 +347,7 @@ def linearize_window_parallel(
     state, energy, H_dd, b_d, H_fd, H_part, b_part, T_rel, T_rl = _window_buffers(n, T_cw, T_lin)
     for c in prange(CHUNKS):
         _linearize_points(c * n // CHUNKS, (c + 1) * n // CHUNKS, pu, pv, idepth, host, color,
-                          weight, img3, T_rel, T_rl, aff, energy_th, cam, huber,
+                          weight, img3, img_index, T_rel, T_rl, aff, energy_th, cam, huber,
                           with_jacobians, state, energy, H_part[c], b_part[c], H_dd, b_d, H_fd)
     H_rel, b_rel = _sum_chunks(H_part, b_part, with_jacobians)
     return state, energy, H_rel, b_rel, H_dd, b_d, H_fd

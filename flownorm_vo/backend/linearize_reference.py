@@ -41,7 +41,7 @@ def pattern_residuals(
         ok = (q[..., 2] > 0) & (idepth[:, None] > 0) & (ku > 2) & (kv > 2) & \
             (ku < wid - 3) & (kv < hgt - 3)
         s = np.full((*ku.shape, 3), np.nan)
-        s[ok] = sample_bilinear3(prob.img3[t], ku[ok], kv[ok])
+        s[ok] = sample_bilinear3(prob.img3[prob.image_indices()[t]], ku[ok], kv[ok])
         ok &= np.isfinite(s).all(-1)
         ea = np.exp(aff[t, 0] - aff[prob.host, 0])[:, None]
         r = s[..., 0] - ea * (prob.color - aff[prob.host, 1][:, None]) - aff[t, 1]

@@ -238,17 +238,18 @@ def sub_problem(prob: WindowProblem, frames: list[int] | None,
             np.ascontiguousarray(prob.v[points]), np.ascontiguousarray(prob.idepth[points]),
             np.ascontiguousarray(prob.host[points]), np.ascontiguousarray(prob.color[points]),
             np.ascontiguousarray(prob.weight[points]), prob.anchor,
-            None if prob.T_fej is None else prob.T_fej.copy())
+            None if prob.T_fej is None else prob.T_fej.copy(), prob.image_index)
     remap = np.full(prob.n_frames, -1, np.int64)
     remap[np.asarray(frames)] = np.arange(len(frames))
     host = remap[prob.host[points]]
     return WindowProblem(
-        prob.cam, np.ascontiguousarray(prob.img3[frames]), prob.T_cw[frames].copy(),
+        prob.cam, prob.img3, prob.T_cw[frames].copy(),
         prob.aff[frames].copy(), prob.aff_prior[frames].copy(), prob.energy_th[frames].copy(),
         np.ascontiguousarray(prob.u[points]), np.ascontiguousarray(prob.v[points]),
         np.ascontiguousarray(prob.idepth[points]), np.ascontiguousarray(host),
         np.ascontiguousarray(prob.color[points]), np.ascontiguousarray(prob.weight[points]), 0,
-        None if prob.T_fej is None else prob.T_fej[frames].copy())
+        None if prob.T_fej is None else prob.T_fej[frames].copy(),
+        prob.image_indices()[np.asarray(frames, np.int64)])
 
 
 def reduced_data_system(prob: WindowProblem, huber: float) -> tuple[np.ndarray, np.ndarray]:
@@ -257,8 +258,8 @@ def reduced_data_system(prob: WindowProblem, huber: float) -> tuple[np.ndarray, 
     residuals at the state, Jacobians at :func:`.window.lin_poses` (``prob.T_fej``)."""
     T_lin = lin_poses(prob, prob.T_cw)
     out = linearize_window(prob.u, prob.v, prob.idepth, prob.host, prob.color, prob.weight,
-                           prob.img3, prob.T_cw, prob.aff, prob.energy_th, prob.cam, huber,
-                           True, T_lin)
+                           prob.img3, prob.image_indices(), prob.T_cw, prob.aff,
+                           prob.energy_th, prob.cam, huber, True, T_lin)
     state, _, H_rel, b_rel, H_dd, b_d, H_fd = out
     _, M = relative_pieces(T_lin, prob.aff)
     H, b = accumulate_frames(H_rel, b_rel, M)

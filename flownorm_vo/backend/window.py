@@ -116,7 +116,8 @@ class WindowProblem:
 
     Attributes:
         cam: (4,) float64 level-0 (fx, fy, cx, cy).
-        img3: (F, H, W, 3) float32 level-0 [I, dx, dy] of each keyframe.
+        img3: (C, H, W, 3) float32 level-0 [I, dx, dy] images; keyframe f's is
+            ``img3[image_index[f]]`` (a buffer shared with other problems, see :class:`Img3Stack`).
         T_cw: (F, 4, 4) float64 world→camera poses.
         aff: (F, 2) float64 absolute (A, B); aff_prior: (F, 2) their prior means.
         energy_th: (F,) float64 per-frame outlier thresholds (DSO frameEnergyTH).
@@ -142,10 +143,17 @@ class WindowProblem:
     weight: np.ndarray
     anchor: int = 0
     T_fej: np.ndarray | None = None
+    image_index: np.ndarray | None = None  # (F,) int64 keyframe f's image; None: 0 … F−1
 
     @property
     def n_frames(self) -> int:
         return int(self.T_cw.shape[0])
+
+    def image_indices(self) -> np.ndarray:
+        """(F,) int64: where in ``img3`` each keyframe's image is."""
+        if self.image_index is None:
+            return np.arange(self.n_frames, dtype=np.int64)
+        return self.image_index
 
     @property
     def n_points(self) -> int:
@@ -168,22 +176,53 @@ def host_patterns(pyr: Any, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, n
 
 
 class Img3Stack:
-    """The level-0 ``[I, dx, dy]`` images of a list of keyframes stacked (F, H, W, 3),
-    kept while the same pyramids (by identity, in order) are asked for again: a window's
-    BA and its marginalisations then share one copy (26 MB for 7 keyframes at 640×480)."""
+    """The level-0 ``[I, dx, dy]`` images of the window's keyframes in one (C, H, W, 3)
+    buffer: a keyframe's image is copied in once, when a problem first asks
+    for its pyramid (by identity), and stays while the last two requests name it, so a
+    window's BA and its marginalisations share it without stacking copies (3.7 MB per
+    keyframe at 640×480)."""
 
     def __init__(self) -> None:
-        self._pyramids: tuple[Any, ...] = ()
-        self._stack: np.ndarray | None = None
+        self._buf: np.ndarray | None = None
+        self._held: list[Any] = []  # the pyramid of each buffer entry (None: free)
+        self._last: set[int] = set()
 
-    def get(self, pyramids: list[Any]) -> np.ndarray:
-        if self._stack is not None and len(pyramids) == len(self._pyramids) and all(
-                a is b for a, b in zip(pyramids, self._pyramids, strict=True)):
-            return self._stack
-        self._pyramids, self._stack = (), None  # the old copy goes before the new is made
-        stack = np.stack([p.img3[0] for p in pyramids])
-        self._pyramids, self._stack = tuple(pyramids), stack
-        return stack
+    def get(self, pyramids: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+        """``(buffer, index (F,) int64)``: pyramid f's level-0 image is ``buffer[index[f]]``."""
+        ids = {id(p) for p in pyramids}
+        keep = ids | self._last
+        self._last = ids
+        shape = pyramids[0].img3[0].shape if pyramids else None
+        if self._buf is not None and shape is not None and self._buf.shape[1:] != shape:
+            self._buf, self._held = None, []  # another image size: start afresh
+        self._held = [p if p is not None and id(p) in keep else None for p in self._held]
+        where = {id(p): k for k, p in enumerate(self._held) if p is not None}
+        index = np.empty(len(pyramids), np.int64)
+        for f, p in enumerate(pyramids):
+            k = where.get(id(p))
+            if k is None:
+                k = self._free_entry(shape, len(pyramids))
+                self._buf[k] = p.img3[0]
+                self._held[k] = p
+                where[id(p)] = k
+            index[f] = k
+        assert self._buf is not None or not pyramids
+        return (self._buf if self._buf is not None else np.zeros((0, 1, 1, 3), np.float32),
+                index)
+
+    def _free_entry(self, shape: tuple[int, ...], wanted: int) -> int:
+        """A free buffer entry; the buffer grows (its images kept) when none is."""
+        free = [k for k, p in enumerate(self._held) if p is None]
+        if free:
+            return free[0]
+        old = self._buf
+        cap = max(len(self._held) + 4, wanted + 2)
+        self._buf = np.empty((cap, *shape), np.float32)
+        if old is not None:
+            self._buf[:old.shape[0]] = old
+        k = len(self._held)
+        self._held += [None] * (cap - k)
+        return k
 
 
 def build_window(
@@ -201,8 +240,10 @@ def build_window(
     T_cw = np.stack([np.linalg.inv(kf.T_world_cam) for kf in keyframes])
     aff = np.stack([np.asarray(kf.affine, np.float64) for kf in keyframes])
     pyramids = [kf.pyramid for kf in keyframes]
-    img3 = images.get(pyramids) if images is not None else np.stack(
-        [p.img3[0] for p in pyramids])
+    if images is not None:
+        img3, index = images.get(pyramids)
+    else:
+        img3, index = np.stack([p.img3[0] for p in pyramids]), None
     us, vs, ds, hs, cs, ws, kept = [], [], [], [], [], [], []
     for f, kf in enumerate(keyframes):
         a = kf.active
@@ -233,7 +274,7 @@ def build_window(
     prob = WindowProblem(cam, np.ascontiguousarray(img3), T_cw, aff, prior, th,
                          np.ascontiguousarray(u), np.ascontiguousarray(v),
                          np.ascontiguousarray(d), host, np.ascontiguousarray(color),
-                         np.ascontiguousarray(weight), anchor)
+                         np.ascontiguousarray(weight), anchor, image_index=index)
     return prob, kept
 
 
@@ -294,8 +335,9 @@ def linearize(
     aff = prob.aff if aff is None else aff
     idepth = prob.idepth if idepth is None else idepth
     T_lin = lin_poses(prob, T_cw)
-    args = (prob.u, prob.v, idepth, prob.host, prob.color, prob.weight, prob.img3, T_cw, aff,
-            prob.energy_th, prob.cam, huber, with_jacobians, T_lin)
+    args = (prob.u, prob.v, idepth, prob.host, prob.color, prob.weight, prob.img3,
+            prob.image_indices(), T_cw, aff, prob.energy_th, prob.cam, huber, with_jacobians,
+            T_lin)
     if parallel and spare_core() and _PARALLEL.acquire(blocking=False):
         try:
             out = linearize_window_parallel(*args)
