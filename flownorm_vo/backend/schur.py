@@ -95,7 +95,8 @@ def schur_complement(
     """``(H_Fd H_dd⁻¹ H_dF (8F, 8F), H_Fd H_dd⁻¹ b_d (8F,))`` — to subtract from H_FF, b_F.
 
     H_dd (N,) must already hold any damping/prior; points with ``H_dd ≤ 0`` or no IN pair
-    are skipped (they are not updated by :func:`back_substitute` either).
+    are skipped (they are not updated by :func:`back_substitute` either). Only the blocks
+    (f, g ≥ f) are summed; the others are their mirror (S is exactly symmetric).
     """
     n = host.shape[0]
     F = state.shape[1]
@@ -119,12 +120,17 @@ def schur_complement(
             for i in range(NF):
                 ci = col[f, i] * inv
                 s[of + i] += ci * b_d[p]
-                for g in range(F):
+                for g in range(f, F):
                     if not used[g]:
                         continue
                     og = NF * g
                     for j in range(NF):
                         S[of + i, og + j] += ci * col[g, j]
+    for f in range(F):
+        for g in range(f + 1, F):
+            for i in range(NF):
+                for j in range(NF):
+                    S[NF * g + j, NF * f + i] = S[NF * f + i, NF * g + j]
     return S, s
 
 
