@@ -215,8 +215,8 @@ class Img3Stack:
         free = [k for k, p in enumerate(self._held) if p is None]
         if free:
             return free[0]
-        old = self._buf
-        cap = max(len(self._held) + 4, wanted + 2)
+        old = self._buf  # grows by one entry: no more memory than the window needs
+        cap = max(len(self._held) + 1, wanted)
         self._buf = np.empty((cap, *shape), np.float32)
         if old is not None:
             self._buf[:old.shape[0]] = old
