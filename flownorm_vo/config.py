@@ -188,9 +188,10 @@ class MappingConfig:
         "is idle (runnable threads now; DSO multi-threads it too); the same bits either way; "
         "real-time mode keeps it on one core")
     ba_step_stop: float = option(
-        1.2, "the BA stops once an accepted step is below DSO's step thresholds times this "
-        "factor (DSO setting_thOptIterations, 1.2; docs/backend.md); 0: only the relative "
-        "energy decrease stops it", low=0.0)
+        0.5, "the BA stops once an accepted step is below DSO's step thresholds times this "
+        "factor (DSO setting_thOptIterations is 1.2: faster, ATE ~5-10 % higher over the "
+        "precision sweep; docs/backend.md); 0: only the relative energy decrease stops it",
+        low=0.0)
     ba_marginalize: bool = option(
         True, "fold keyframes leaving the window into a prior (first-estimate Jacobians)"
     )

@@ -76,7 +76,7 @@ class BASettings:
     exposure_prior_b: float = 1e8
     min_good: int = 1
     lambda_init: float = 1e-2
-    step_stop: float = 1.2
+    step_stop: float = 0.5
     parallel: bool = False
     scale_gauge: bool = True
     marginalize: bool = True
