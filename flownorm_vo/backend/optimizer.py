@@ -338,9 +338,9 @@ class WindowBA:
         self.last_marg_ms: float = 0.0
         self.last_marg_points_ms: float = 0.0
         # the last optimised problem (frame ids, problem, surviving points): the next
-        # marginalisation reuses its host patterns and stacked images when nothing changed
+        # marginalisation reuses its host patterns when nothing changed
         self._last_problem: tuple[list[int], WindowProblem, np.ndarray] | None = None
-        self._images = Img3Stack()  # the window's stacked images, shared by its problems
+        self._images = Img3Stack()  # the window's images, one buffer shared by its problems
 
     @staticmethod
     def _prior_mean(kf: Any) -> np.ndarray:

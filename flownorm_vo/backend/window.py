@@ -177,10 +177,12 @@ def host_patterns(pyr: Any, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, n
 
 class Img3Stack:
     """The level-0 ``[I, dx, dy]`` images of the window's keyframes in one (C, H, W, 3)
-    buffer: a keyframe's image is copied in once, when a problem first asks
-    for its pyramid (by identity), and stays while the last two requests name it, so a
-    window's BA and its marginalisations share it without stacking copies (3.7 MB per
-    keyframe at 640×480)."""
+    buffer: a keyframe's image is copied in once, when a problem first asks for its
+    pyramid (by identity), and stays while the last two requests name it, so a window's
+    BA and its marginalisations share it without stacking copies (3.7 MB per keyframe at
+    640×480). A problem's images are therefore valid until two later requests have left
+    one of its keyframes out: :class:`~.optimizer.WindowBA` uses each problem before that
+    (its cached one is taken by the next marginalisation, before any other request)."""
 
     def __init__(self) -> None:
         self._buf: np.ndarray | None = None
@@ -189,11 +191,13 @@ class Img3Stack:
 
     def get(self, pyramids: list[Any]) -> tuple[np.ndarray, np.ndarray]:
         """``(buffer, index (F,) int64)``: pyramid f's level-0 image is ``buffer[index[f]]``."""
+        if not pyramids:
+            return np.zeros((0, 1, 1, 3), np.float32), np.zeros(0, np.int64)
         ids = {id(p) for p in pyramids}
         keep = ids | self._last
         self._last = ids
-        shape = pyramids[0].img3[0].shape if pyramids else None
-        if self._buf is not None and shape is not None and self._buf.shape[1:] != shape:
+        shape = pyramids[0].img3[0].shape
+        if self._buf is not None and self._buf.shape[1:] != shape:
             self._buf, self._held = None, []  # another image size: start afresh
         self._held = [p if p is not None and id(p) in keep else None for p in self._held]
         where = {id(p): k for k, p in enumerate(self._held) if p is not None}
@@ -206,9 +210,8 @@ class Img3Stack:
                 self._held[k] = p
                 where[id(p)] = k
             index[f] = k
-        assert self._buf is not None or not pyramids
-        return (self._buf if self._buf is not None else np.zeros((0, 1, 1, 3), np.float32),
-                index)
+        assert self._buf is not None
+        return self._buf, index
 
     def _free_entry(self, shape: tuple[int, ...], wanted: int) -> int:
         """A free buffer entry; the buffer grows (its images kept) when none is."""
