@@ -10,7 +10,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
 from flownorm_vo.errors import InputError
 from flownorm_vo.flow.base import FlowField, sample_flow_bilinear
@@ -122,6 +121,8 @@ def fill_invalid(flow: np.ndarray, valid: np.ndarray) -> np.ndarray:
         return flow
     if not valid.any():
         return np.zeros_like(flow)
+    from scipy import ndimage  # here: SciPy costs ~0.5 s of every run's start-up
+
     _, (iy, ix) = ndimage.distance_transform_edt(~valid, return_indices=True)
     return np.ascontiguousarray(flow[iy, ix])
 

@@ -33,7 +33,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.spatial import cKDTree
 
 from flownorm_vo.frontend.pattern import PATTERN
 from flownorm_vo.geometry.lie import se3_exp
@@ -409,6 +408,8 @@ def make_level_points(
     n = uv.shape[0]
     m = min(n_neighbours, max(n - 1, 0))
     if m > 0:
+        from scipy.spatial import cKDTree  # here: SciPy costs ~0.5 s of every run's start-up
+
         _, idx = cKDTree(uv).query(uv, k=m + 1)
         nb = np.ascontiguousarray(idx[:, 1:], dtype=np.int64)
     else:
@@ -424,6 +425,8 @@ def link_parents(fine: LevelPoints, coarse: LevelPoints) -> None:
     """Set ``fine.parent`` to the nearest coarse point of each fine point (DSO's kNN parent)."""
     if coarse.n == 0 or fine.n == 0:
         return
+    from scipy.spatial import cKDTree
+
     pos = (fine.uv + 0.5) * 0.5 - 0.5
     _, idx = cKDTree(coarse.uv).query(pos, k=1)
     fine.parent = np.ascontiguousarray(idx, dtype=np.int64)
