@@ -182,6 +182,10 @@ class MappingConfig:
         "affineOptModeB)", low=0.0
     )
     ba_min_good: int = option(1, "fewest good residuals a point needs to stay", low=0)
+    ba_max_idepth_ratio: float = option(
+        100.0, "a point whose inverse depth ends a BA above this multiple of the window's "
+        "median is dropped (one driven towards the epipole grows without bound until the "
+        "normal equations overflow); 0: no bound", low=0.0)
     ba_lambda: float = option(1e-2, "starting LM damping of the BA", low=0.0)
     ba_parallel: bool = option(
         True, "deterministic mode: linearise the window BA in numba's threads while a core "

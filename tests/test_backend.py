@@ -126,6 +126,20 @@ def test_outlier_threshold_marks_pairs() -> None:
     assert drop[:5].all() and drop[5:].mean() < 0.1
 
 
+def test_points_far_closer_than_the_window_are_dropped_whatever_their_residuals() -> None:
+    """An inverse depth the BA drove towards the epipole (p6-farwall, skip 4: 1e3 at
+    activation, ×10¹⁴ per BA, until the marginalisation's eigen-decomposition overflowed)
+    is dropped at 100× the window's median even while its residuals are inliers."""
+    prob, _ = problem(2)
+    prob.energy_th[:] = 1e9  # every pair an inlier
+    lin = linearize(prob, 9.0)
+    idepth = prob.idepth.copy()
+    med = float(np.median(idepth))
+    idepth[0], idepth[1] = 1e4 * med, 50.0 * med
+    assert not outlier_points(lin, idepth, 1).any()  # the residual test alone keeps them
+    drop = outlier_points(lin, idepth, 1, max_idepth_ratio=100.0)
+    assert drop[0] and not drop[1:].any()
+
 def _in_rows(prob: WindowProblem, T_cw, aff, idepth, mask) -> np.ndarray:
     P = lin_ref.pattern_residuals(prob, T_cw, aff, idepth, 9.0)
     return P["r"][mask]

@@ -497,7 +497,7 @@ class WindowBA:
         lin = linearize(prob, s.huber, True, affine_prior=aff_w, parallel=s.parallel)
         d_before = prob.idepth.copy()
         res, lin = optimize_problem(prob, s, lin, term)
-        drop = outlier_points(lin, prob.idepth, s.min_good)
+        drop = outlier_points(lin, prob.idepth, s.min_good, s.max_idepth_ratio)
         ok = ~drop & (d_before > 0) & (prob.idepth > 0)
         if ok.any():
             res.depth_ratio = float(np.median(d_before[ok] / prob.idepth[ok]))

@@ -46,7 +46,10 @@ class BASettings:
     ``ba_exposure_prior_a`` / ``ba_exposure_prior_b`` (used instead when every keyframe of
     the window has an exposure prior ``Keyframe.affine_prior`` — (log t/t₀, 0) — DSO's
     affineOptModeA/B 1e12 / 1e8 of photometric mode 0), ``ba_min_good``
-    (points with fewer IN residuals are dropped), ``ba_lambda`` (initial LM λ),
+    (points with fewer IN residuals are dropped), ``ba_max_idepth_ratio`` (points whose
+    inverse depth ends above this multiple of the window's median are dropped: no real
+    point is that close, and one the BA drives towards the epipole grows without bound,
+    ~×10¹⁴ per BA, until the normal equations overflow), ``ba_lambda`` (initial LM λ),
     ``ba_step_stop`` (stop once the accepted step is below DSO's thresholds times this factor,
     DSO ``setting_thOptIterations`` = 1.2; 0: only the relative energy decrease stops).
 
@@ -75,6 +78,7 @@ class BASettings:
     exposure_prior_a: float = 1e12
     exposure_prior_b: float = 1e8
     min_good: int = 1
+    max_idepth_ratio: float = 100.0
     lambda_init: float = 1e-2
     step_stop: float = 0.5
     parallel: bool = False
@@ -102,7 +106,8 @@ class BASettings:
             enabled=cfg.bundle_adjustment, iterations=cfg.ba_iterations, huber=cfg.ba_huber,
             affine_prior_a=cfg.ba_affine_prior_a, affine_prior_b=cfg.ba_affine_prior_b,
             exposure_prior_a=cfg.ba_exposure_prior_a, exposure_prior_b=cfg.ba_exposure_prior_b,
-            min_good=cfg.ba_min_good, lambda_init=cfg.ba_lambda, step_stop=cfg.ba_step_stop,
+            min_good=cfg.ba_min_good, max_idepth_ratio=cfg.ba_max_idepth_ratio,
+            lambda_init=cfg.ba_lambda, step_stop=cfg.ba_step_stop,
             parallel=cfg.ba_parallel,
             marginalize=cfg.ba_marginalize, marg_weight=cfg.ba_marg_weight,
             marginalize_points=cfg.ba_marginalize_points, marg_min_res=cfg.ba_marg_min_res,
@@ -371,13 +376,18 @@ def point_quality(lin: Linearization) -> tuple[np.ndarray, np.ndarray]:
     return (lin.state == PAIR_IN).sum(1), (lin.state == PAIR_OUTLIER).sum(1)
 
 
-def outlier_points(lin: Linearization, idepth: np.ndarray, min_good: int) -> np.ndarray:
-    """(N,) bool: points to drop — fewer than ``min_good`` IN pairs, or a non-positive /
-    non-finite inverse depth. Outlier pairs themselves only leave the normal equations (they
+def outlier_points(lin: Linearization, idepth: np.ndarray, min_good: int,
+                   max_idepth_ratio: float = 0.0) -> np.ndarray:
+    """(N,) bool: points to drop — fewer than ``min_good`` IN pairs, a non-positive /
+    non-finite inverse depth, or (``max_idepth_ratio`` > 0) one above that multiple of the
+    median of the valid ones. Outlier pairs themselves only leave the normal equations (they
     are re-tested at every linearisation); a point goes when none of its pairs is good, as
     DSO's ``removeOutliers`` drops points without residuals."""
     n_in, _ = point_quality(lin)
-    return (n_in < min_good) | ~np.isfinite(idepth) | (idepth <= 0)
+    bad = (n_in < min_good) | ~np.isfinite(idepth) | (idepth <= 0)
+    if max_idepth_ratio > 0 and not bad.all():
+        bad |= idepth > max_idepth_ratio * float(np.median(idepth[~bad]))
+    return bad
 
 
 def write_back(keyframes: list[Any], prob: WindowProblem, kept: list[np.ndarray],
