@@ -170,6 +170,11 @@ class MappingConfig:
         True, "windowed photometric bundle adjustment on every new keyframe"
     )
     ba_iterations: int = option(6, "LM iterations of the window BA per keyframe", low=1)
+    ba_init_iterations: int = option(
+        20, "LM iterations of the window BA over the initialiser's two keyframes, run "
+        "before the first frame is tracked against them (DSO's makeKeyFrame optimises "
+        "them too, 15 iterations below 4 keyframes; docs/precision.md, finding 5); 0: none",
+        low=0)
     ba_huber: float = option(9.0, "Huber threshold of the BA residuals (intensity)", low=0.0)
     ba_affine_prior_a: float = option(1e8, "prior weight pulling each keyframe's A", low=0.0)
     ba_affine_prior_b: float = option(1e5, "prior weight pulling each keyframe's B", low=0.0)

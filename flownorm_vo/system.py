@@ -197,23 +197,24 @@ class System:
         i0, t0s, pyr0, exp0 = self._init_first
         T_w_first = self._anchor.copy()
         T_w_second = T_w_first @ np.linalg.inv(res.T_second_first)
-        aff0 = np.zeros(2)
         alpha = math.log(exposure / exp0) if exposure and exp0 else 0.0
         aff1 = np.array([alpha, 0.0])
-        kf0 = Keyframe(i0, t0s, pyr0, T_w_first, aff0, self.mapper.new_immature(pyr0))
+        kf0 = Keyframe(i0, t0s, pyr0, T_w_first, np.zeros(2), self.mapper.new_immature(pyr0))
         kf0.active.append(res.points[:, 0], res.points[:, 1], res.points[:, 2])
         kf0.immature = kf0.immature.subset(np.zeros(len(kf0.immature), bool))  # all active
         self._insert_keyframe(kf0, exp0)
-        self._insert_keyframe(Keyframe(index, timestamp, pyr, T_w_second, aff1,
-                                       self.mapper.new_immature(pyr)), exposure)
+        kf1 = Keyframe(index, timestamp, pyr, T_w_second, aff1, self.mapper.new_immature(pyr))
+        self._insert_keyframe(kf1, exposure)
+        self.mapper.optimize_initial()
         self.worker.promote(index)
         self.initialized = True
-        self._last = FrameShell(index, timestamp, T_w_second, aff1, exposure)
-        self._prelast = FrameShell(i0, t0s, T_w_first, aff0, exp0)
+        self._last = FrameShell(index, timestamp, kf1.T_world_cam.copy(), kf1.affine.copy(),
+                                exposure)
+        self._prelast = FrameShell(i0, t0s, kf0.T_world_cam.copy(), kf0.affine.copy(), exp0)
         self.shells.append(self._last)
         self._publish_reference()
         log.info("initialised on frames %d-%d (%s, rmse %.2f)", i0, index, res.method, res.rmse)
-        return FrameResult(index, timestamp, T_w_second, "keyframe", rmse=res.rmse,
+        return FrameResult(index, timestamp, self._last.T_world_cam, "keyframe", rmse=res.rmse,
                            timings_ms=timings, extra={"initialized": True})
 
     def _insert_keyframe(self, kf: Keyframe, exposure: float | None) -> None:

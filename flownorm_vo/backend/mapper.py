@@ -467,15 +467,21 @@ class Mapper:
         return {k: {"mean": float(np.mean(v)), "max": float(np.max(v)), "n": len(v)}
                 for k, v in self.timings_ms.items() if v}
 
-    def optimize(self, iterations: int | None = None) -> None:
+    def optimize_initial(self) -> None:
+        """BA of a new map's first two keyframes (the initialiser's pose and inverse
+        depths, at full resolution), with ``ba_init_iterations`` LM iterations."""
+        if self.cfg.ba_init_iterations > 0:
+            self.optimize(self.cfg.ba_init_iterations, cap=False)
+
+    def optimize(self, iterations: int | None = None, cap: bool = True) -> None:
         """Window optimisation: photometric bundle adjustment (:mod:`flownorm_vo.backend`);
-        ``iterations`` caps the LM iterations of this call."""
+        ``iterations`` caps the LM iterations of this call (``cap=False``: sets them)."""
         if not self.cfg.bundle_adjustment:
             return
         if self.ba is None:
             self.ba = WindowBA(self.cfg, self.K)
         full = self.ba.settings
-        if iterations is not None and iterations < full.iterations:
+        if iterations is not None and (iterations < full.iterations or not cap):
             self.ba.settings = dataclasses.replace(full, iterations=iterations)
         n_before = [len(kf.active) for kf in self.window]
         try:
