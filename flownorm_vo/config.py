@@ -204,7 +204,10 @@ class MappingConfig:
     ba_marginalize: bool = option(
         True, "fold keyframes leaving the window into a prior (first-estimate Jacobians)"
     )
-    ba_marg_weight: float = option(0.25, "weight of marginalised residuals (DSO 0.5²)", low=0.0)
+    ba_marg_weight: float = option(
+        0.5, "weight of marginalised residuals (DSO margWeightFac 0.5² = 0.25: p1-slowturn's "
+        "scale stepped by 0.3 % on its slow-down with it; docs/precision.md, finding 7)",
+        low=0.0)
     ba_marginalize_points: bool = option(
         True, "fold inlier points leaving the newest keyframe's view into the prior (DSO "
         "flagPointsForRemoval); others are dropped. Needs ba_marginalize"

@@ -12,7 +12,7 @@ prior on the remaining keyframes' 8 parameters (pose 6 + affine 2):
   DSO drops these residuals instead (``other_residuals=False``);
 * v's affine prior (DSO adds the frame prior before ``marginalizeFrame``).
 
-The residual part is weighted by ``marg_weight`` (DSO margWeightFac = 0.25), then the
+The residual part is weighted by ``marg_weight`` (0.5; DSO margWeightFac = 0.25), then the
 existing prior is added and v's 8 parameters are Schur-complemented out:
 ``H_M ← H_rr − H_rv H_vv⁻¹ H_vr``, ``b_M ← b_r − H_rv H_vv⁻¹ b_v``.
 

@@ -54,7 +54,7 @@ class BASettings:
     DSO ``setting_thOptIterations`` = 1.2; 0: only the relative energy decrease stops).
 
     Marginalisation (:mod:`.marginalize`): ``ba_marginalize`` (bool, True: keyframes leaving
-    fold into a FEJ prior), ``ba_marg_weight`` (0.25, DSO margWeightFac on the marginalised
+    fold into a FEJ prior), ``ba_marg_weight`` (0.5; DSO margWeightFac 0.25 on the marginalised
     residuals), ``ba_marg_other_residuals`` (True: other points' residuals in the leaving
     keyframe enter with their own idepth copy; False: dropped, as DSO), ``ba_gauge``
     ("auto": "nullspace" while a marginalisation prior is present — no frame fixed, a weak
@@ -84,7 +84,7 @@ class BASettings:
     parallel: bool = False
     scale_gauge: bool = True
     marginalize: bool = True
-    marg_weight: float = 0.25
+    marg_weight: float = 0.5
     marg_other_residuals: bool = True
     gauge: str = "auto"
     marginalize_points: bool = True
