@@ -131,15 +131,17 @@ mapping:
   activation_min_idepth_h: 0.0
   bundle_adjustment: true
   ba_iterations: 6
+  ba_init_iterations: 20
   ba_huber: 9.0
   ba_affine_prior_a: 100000000.0
   ba_affine_prior_b: 100000.0
   ba_exposure_prior_a: 1000000000000.0
   ba_exposure_prior_b: 100000000.0
   ba_min_good: 1
+  ba_max_idepth_ratio: 100.0
   ba_lambda: 0.01
   ba_marginalize: true
-  ba_marg_weight: 0.25
+  ba_marg_weight: 0.5
   ba_marginalize_points: true
   ba_marg_min_res: 3
   ba_marg_min_idepth_h: 50.0

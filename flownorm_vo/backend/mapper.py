@@ -471,11 +471,15 @@ class Mapper:
         """BA of a new map's first two keyframes (the initialiser's pose and inverse
         depths, at full resolution), with ``ba_init_iterations`` LM iterations."""
         if self.cfg.ba_init_iterations > 0:
-            self.optimize(self.cfg.ba_init_iterations, cap=False)
+            self._optimize(self.cfg.ba_init_iterations, cap=False)
 
-    def optimize(self, iterations: int | None = None, cap: bool = True) -> None:
+    def optimize(self, iterations: int | None = None) -> None:
         """Window optimisation: photometric bundle adjustment (:mod:`flownorm_vo.backend`);
-        ``iterations`` caps the LM iterations of this call (``cap=False``: sets them)."""
+        ``iterations`` caps the LM iterations of this call."""
+        self._optimize(iterations, cap=True)
+
+    def _optimize(self, iterations: int | None, cap: bool) -> None:
+        """:meth:`optimize` with ``iterations`` as a cap or (``cap=False``) as the count."""
         if not self.cfg.bundle_adjustment:
             return
         if self.ba is None:
