@@ -140,6 +140,7 @@ def test_points_far_closer_than_the_window_are_dropped_whatever_their_residuals(
     drop = outlier_points(lin, idepth, 1, max_idepth_ratio=100.0)
     assert drop[0] and not drop[1:].any()
 
+
 def _in_rows(prob: WindowProblem, T_cw, aff, idepth, mask) -> np.ndarray:
     P = lin_ref.pattern_residuals(prob, T_cw, aff, idepth, 9.0)
     return P["r"][mask]

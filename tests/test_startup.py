@@ -10,47 +10,44 @@ does it too) takes them to 0.96 mm.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 SPEC = Path(__file__).resolve().parents[1] / "configs" / "experiments" / "precision_sweep.yaml"
 
 
 def render_sweep_start(out: Path, name: str, frames: int) -> Path:
-    """The first ``frames`` frames of a precision-sweep sequence (same images)."""
-    from flownorm_vo.synth import config_from_dict, load_preset, render_sequence
+    """The first ``frames`` frames of a precision-sweep sequence, rendered as the sweep
+    renders it (same images), into ``out/datasets``."""
+    from flownorm_vo.experiments.grid import _render_dataset
+    from flownorm_vo.experiments.spec import load_spec
 
-    spec = yaml.safe_load(SPEC.read_text())
-    ds = next(d for d in spec["datasets"] if d["name"] == name)
-    cfg = config_from_dict({**ds["render"], "frames": frames}, base=load_preset(ds["preset"]))
-    render_sequence(cfg, out, seed=ds["seed"])
-    return out
+    entry = next(d for d in load_spec(SPEC).spec.datasets if d.name == name)
+    return _render_dataset(dataclasses.replace(entry, frames=frames), out, False).path
 
 
 def early_rmse(seq: Path, overrides: list[str]) -> tuple[float, int]:
-    """Sim(3) RMSE (m) of every tracked frame's pose against the truth, and their count."""
+    """Sim(3) ATE RMSE (m) of every tracked frame's pose against the truth, and their count."""
     from flownorm_vo.config import load_config
     from flownorm_vo.datasets import DatasetOptions, open_dataset
-    from flownorm_vo.evaluation.metrics import umeyama
+    from flownorm_vo.evaluation.metrics import ate
     from flownorm_vo.system import System
-    from flownorm_vo.trajectory import read_tum
+    from flownorm_vo.trajectory import Trajectory, read_tum
 
-    gt = read_tum(seq / "groundtruth.txt")
     cfg = load_config(None, ["method=dso", "system.mode=deterministic", *overrides])
     ds = open_dataset(seq, DatasetOptions(prefetch=0))
     system = System(cfg, ds.K, ds.width, ds.height)
-    est, truth = [], []
+    stamps, poses = [], []
     for r in ds:
         res = system.process(r.index, r.timestamp, r.image, r.exposure_ms)
         if system.initialized and res.T_world_cam is not None:
-            est.append(res.T_world_cam[:3, 3])
-            truth.append(gt.T_world_cam[r.index, :3, 3])
+            stamps.append(r.timestamp)
+            poses.append(res.T_world_cam)
     system.finish()
-    p, g = np.array(est), np.array(truth)
-    R, t, s = umeyama(p, g, with_scale=True)
-    return float(np.sqrt(np.mean(np.sum((s * p @ R.T + t - g) ** 2, axis=1)))), len(p)
+    result = ate(Trajectory(np.array(stamps), np.array(poses)), read_tum(seq / "groundtruth.txt"))
+    return result.rmse, result.n
 
 
 def test_initial_window_ba_sharpens_the_first_frames(tmp_path: Path) -> None:

@@ -471,21 +471,22 @@ class Mapper:
         """BA of a new map's first two keyframes (the initialiser's pose and inverse
         depths, at full resolution), with ``ba_init_iterations`` LM iterations."""
         if self.cfg.ba_init_iterations > 0:
-            self._optimize(self.cfg.ba_init_iterations, cap=False)
+            self._optimize(self.cfg.ba_init_iterations)
 
     def optimize(self, iterations: int | None = None) -> None:
         """Window optimisation: photometric bundle adjustment (:mod:`flownorm_vo.backend`);
         ``iterations`` caps the LM iterations of this call."""
-        self._optimize(iterations, cap=True)
+        capped = iterations is not None and iterations < self.cfg.ba_iterations
+        self._optimize(iterations if capped else None)
 
-    def _optimize(self, iterations: int | None, cap: bool) -> None:
-        """:meth:`optimize` with ``iterations`` as a cap or (``cap=False``) as the count."""
+    def _optimize(self, iterations: int | None) -> None:
+        """The window BA with ``iterations`` LM iterations (None: ``ba_iterations``)."""
         if not self.cfg.bundle_adjustment:
             return
         if self.ba is None:
             self.ba = WindowBA(self.cfg, self.K)
         full = self.ba.settings
-        if iterations is not None and (iterations < full.iterations or not cap):
+        if iterations is not None:
             self.ba.settings = dataclasses.replace(full, iterations=iterations)
         n_before = [len(kf.active) for kf in self.window]
         try:

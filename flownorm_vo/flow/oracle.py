@@ -121,7 +121,7 @@ def fill_invalid(flow: np.ndarray, valid: np.ndarray) -> np.ndarray:
         return flow
     if not valid.any():
         return np.zeros_like(flow)
-    from scipy import ndimage  # here: SciPy costs ~0.5 s of every run's start-up
+    from scipy import ndimage  # here: keeps it out of every run's start-up (10 MB)
 
     _, (iy, ix) = ndimage.distance_transform_edt(~valid, return_indices=True)
     return np.ascontiguousarray(flow[iy, ix])

@@ -408,7 +408,7 @@ def make_level_points(
     n = uv.shape[0]
     m = min(n_neighbours, max(n - 1, 0))
     if m > 0:
-        from scipy.spatial import cKDTree  # here: SciPy costs ~0.5 s of every run's start-up
+        from scipy.spatial import cKDTree  # here: keeps it out of every run's start-up (10 MB)
 
         _, idx = cKDTree(uv).query(uv, k=m + 1)
         nb = np.ascontiguousarray(idx[:, 1:], dtype=np.int64)
