@@ -139,6 +139,8 @@ mapping:
   ba_exposure_prior_b: 100000000.0
   ba_min_good: 1
   ba_max_idepth_ratio: 100.0
+  ba_drop_stale: true
+  reference_inliers: true
   ba_lambda: 0.01
   ba_marginalize: true
   ba_marg_weight: 0.5

@@ -187,6 +187,14 @@ class MappingConfig:
         "affineOptModeB)", low=0.0
     )
     ba_min_good: int = option(1, "fewest good residuals a point needs to stay", low=0)
+    ba_drop_stale: bool = option(
+        True, "a point whose residuals into the two newest keyframes are both outliers at the "
+        "end of a BA leaves the window (marginalised if an inlier elsewhere, else dropped; "
+        "DSO PointHessian::isOOB)")
+    reference_inliers: bool = option(
+        True, "the tracking reference of a new keyframe holds only the points whose residual "
+        "into it was an inlier at the end of its BA (DSO makeCoarseDepthL0); false: every "
+        "active point")
     ba_max_idepth_ratio: float = option(
         100.0, "a point whose inverse depth ends a BA above this multiple of the window's "
         "median is dropped (one driven towards the epipole grows without bound until the "

@@ -236,7 +236,7 @@ class System:
     def _publish_reference(self) -> None:
         """Build the tracking reference of the newest keyframe and swap it in."""
         kf = self.mapper.window[-1]
-        u, v, d = self.mapper.project_active_into(kf)
+        u, v, d = self.mapper.reference_points(kf)
         ref = TrackingReference.build(kf, u, v, d, self.cfg.tracker, self._features)
         with self._ref_lock:
             self._ref = ref

@@ -431,3 +431,61 @@ def test_img3_stack_copies_each_keyframe_image_once() -> None:
     big = [SimpleNamespace(img3=[np.ones((4, 5, 3), np.float32)])]
     buf5, idx5 = cache.get(big)  # another image size starts afresh
     check(buf5, idx5, big)
+
+
+def _occluded_window(seed: int = 4, n_occluded: int = 5) -> list:
+    """A 4-keyframe plane window where the first ``n_occluded`` points of keyframe 0 are
+    covered by a bright block in the two newest keyframes (visible in keyframe 1)."""
+    from flownorm_vo.geometry.transforms import reproject
+
+    kfs = make_window(np.random.default_rng(seed), F=4, n_per=40)
+    a = kfs[0].active
+    Kinv = np.linalg.inv(K)
+    for kf in kfs[2:]:
+        u, v, _ = reproject(Kinv, K, a.u[:n_occluded], a.v[:n_occluded], a.idepth[:n_occluded],
+                            np.linalg.inv(kf.T_world_cam) @ kfs[0].T_world_cam)
+        img = kf.pyramid.images[0].copy()
+        for x, y in zip(np.round(u).astype(int), np.round(v).astype(int), strict=True):
+            img[max(y - 4, 0):y + 5, max(x - 4, 0):x + 5] = 255.0
+        kf.pyramid = Pyramid(img, K)
+    return kfs
+
+
+def test_points_outliers_in_the_two_newest_keyframes_are_stale_and_not_tracked() -> None:
+    """DSO's isOOB and makeCoarseDepthL0: a point whose residuals into the two newest
+    keyframes are outliers leaves; only points IN in the newest go into the tracking
+    reference. Here five points are occluded in keyframes 2 and 3 but seen in 1."""
+    kfs = _occluded_window()
+    ba = WindowBA(MappingConfig(ba_affine_prior_a=1e6, ba_affine_prior_b=1e4), K)
+    res = ba.optimize(kfs)
+    assert res is not None
+    assert [m.size for m in res.stale] == [len(kf.active) for kf in kfs]
+    assert res.stale[0][:5].all()  # seen (IN) in keyframe 1, so the BA alone keeps them
+    assert len(kfs[0].active) == 40  # none dropped by the BA: the mask rows are the same points
+    assert not res.in_newest[0][:5].any()
+    others = np.concatenate([res.stale[0][5:], *res.stale[1:]])
+    assert others.mean() < 0.05
+    # points of the two newest keyframes' hosts are never stale (no two pairs to judge)
+    assert not res.stale[2].any() and not res.stale[3].any()
+    assert np.concatenate([res.in_newest[0][5:], *res.in_newest[1:3]]).mean() > 0.7
+    assert res.in_newest[3].all()  # the newest keyframe's own points
+
+
+def test_mapper_tracks_against_newest_inliers_and_removes_stale_points() -> None:
+    from flownorm_vo.backend.mapper import Mapper
+
+    for flags in [(True, True), (False, False)]:
+        cfg = MappingConfig(ba_affine_prior_a=1e6, ba_affine_prior_b=1e4,
+                            reference_inliers=flags[0], ba_drop_stale=flags[1])
+        m = Mapper(cfg, K, W, H, seed=0)
+        m.window = _occluded_window()
+        a = m.window[0].active
+        occluded = {(float(x), float(y)) for x, y in zip(a.u[:5], a.v[:5], strict=True)}
+        m.optimize()
+        a = m.window[0].active
+        kept = {(float(x), float(y)) for x, y in zip(a.u, a.v, strict=True)}
+        occluded_left = not (occluded & kept)
+        assert occluded_left == flags[1]
+        n_all = len(m.project_active_into(m.window[-1])[0])
+        n_ref = len(m.reference_points(m.window[-1])[0])
+        assert (n_ref < n_all) == flags[0]

@@ -104,20 +104,38 @@ class Mapper:
         #: keyframes are traced, and the LM iterations of the window BA (None: all)
         self.trace_frames = True
         self.ba_iterations: int | None = None
+        #: per window keyframe, its active points whose pair into the newest keyframe was
+        #: IN at the end of the last BA (empty: no BA ran since the last keyframe)
+        self.in_newest: dict[int, np.ndarray] = {}
 
     # ---------------------------------------------------------------- queries
     def n_active(self) -> int:
         return sum(len(kf.active) for kf in self.window)
 
-    def project_active_into(self, ref: Keyframe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """All active points of the window as (u, v, idepth) in the reference keyframe."""
+    def reference_points(self, ref: Keyframe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points the tracker aligns against ``ref`` (the newest keyframe): with
+        ``reference_inliers`` and a BA over ``ref`` those whose pair into it was IN (DSO's
+        ``makeCoarseDepthL0`` uses only points whose last residual is IN: a point that
+        matched its first tracing frame wrongly stays an inlier there, but not in a new
+        keyframe), else all active points."""
+        masks = self.in_newest if self.cfg.reference_inliers else None
+        return self.project_active_into(ref, masks)
+
+    def project_active_into(self, ref: Keyframe, masks: dict[int, np.ndarray] | None = None
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Active points of the window as (u, v, idepth) in the reference keyframe: all, or
+        of a keyframe in ``masks`` those its mask selects."""
         us, vs, ds = [], [], []
         T_ref_world = np.linalg.inv(ref.T_world_cam)
         for kf in self.window:
-            if len(kf.active) == 0:
+            a = kf.active
+            m = masks.get(kf.frame_index) if masks else None
+            if m is not None and m.size == len(a):
+                a = a.subset(m)
+            if len(a) == 0:
                 continue
             T = T_ref_world @ kf.T_world_cam
-            u, v, d = self._transfer(kf.active.u, kf.active.v, kf.active.idepth, T)
+            u, v, d = self._transfer(a.u, a.v, a.idepth, T)
             us.append(u)
             vs.append(v)
             ds.append(d)
@@ -343,6 +361,13 @@ class Mapper:
                     & (u < self.width - 1 - margin) & (v < self.height - 1 - margin))
             if not keep.all():
                 leaving[kf.frame_index] = ~keep
+        return self._remove_points(leaving)
+
+    def _remove_points(self, leaving: dict[int, np.ndarray]) -> int:
+        """Remove the active points ``leaving`` selects (per host a mask over its active
+        points): the BA's inliers among them are marginalised into its prior and go to the
+        map, the others are dropped (without the BA all go to the map). Returns how many
+        left."""
         if not leaving:
             return 0
         marg = None
@@ -359,6 +384,9 @@ class Mapper:
             kf.points_out += int(gone.sum())
             keep = ~gone
             kf.active = ActivePoints(a.u[keep], a.v[keep], a.idepth[keep])
+            m = self.in_newest.get(kf.frame_index)
+            if m is not None and m.size == keep.size:
+                self.in_newest[kf.frame_index] = m[keep]
             removed += int(gone.sum())
         return removed
 
@@ -489,6 +517,7 @@ class Mapper:
         if iterations is not None:
             self.ba.settings = dataclasses.replace(full, iterations=iterations)
         n_before = [len(kf.active) for kf in self.window]
+        self.in_newest = {}
         try:
             res = self.ba.optimize(self.window)
         finally:
@@ -496,12 +525,17 @@ class Mapper:
         for kf, n in zip(self.window, n_before, strict=True):
             kf.points_out += max(n - len(kf.active), 0)  # dropped by the BA
         if res is not None:
+            self.in_newest = {kf.frame_index: m
+                              for kf, m in zip(self.window, res.in_newest, strict=True)}
+            if self.cfg.ba_drop_stale:
+                self._remove_points({kf.frame_index: m for kf, m in
+                                     zip(self.window, res.stale, strict=True) if m.any()})
             self.depth_ratios.append((self.window[-1].frame_index, res.depth_ratio))
 
     def reset(self) -> list[Keyframe]:
         """Tracking was lost: move the window's active points to the map and empty the
         window; return the keyframes that were in it."""
-        gone, self.window, self.flagged = self.window, [], []
+        gone, self.window, self.flagged, self.in_newest = self.window, [], [], {}
         for kf in gone:
             self.map_points.append(self._world(kf))
         return gone

@@ -57,7 +57,9 @@ from flownorm_vo.backend.window import (
     build_window,
     frame_energy_threshold,
     linearize,
+    newest_pair_states,
     outlier_points,
+    per_keyframe,
     point_quality,
     write_back,
 )
@@ -226,6 +228,11 @@ class OptimizeResult:
     #: median over the surviving points of depth after / depth before: the scale change
     #: this optimisation made (1 = none); the user-visible scale-drift signal
     depth_ratio: float = 1.0
+    #: per window keyframe, masks over its active points after the write-back: the point's
+    #: pair into the newest keyframe is IN (it goes into the tracking reference), and its
+    #: pairs into the two newest are both OUTLIER (it leaves; see ``newest_pair_states``)
+    in_newest: list[np.ndarray] = field(default_factory=list)
+    stale: list[np.ndarray] = field(default_factory=list)
 
 
 def step_is_small(x_F: np.ndarray, idepth: np.ndarray, factor: float) -> bool:
@@ -501,6 +508,9 @@ class WindowBA:
         ok = ~drop & (d_before > 0) & (prob.idepth > 0)
         if ok.any():
             res.depth_ratio = float(np.median(d_before[ok] / prob.idepth[ok]))
+        in_newest, stale = newest_pair_states(lin, prob.host)
+        res.in_newest = per_keyframe(kept, drop, in_newest)
+        res.stale = per_keyframe(kept, drop, stale)
         res.removed = write_back(window, prob, kept, drop)
         self._last_problem = ([kf.frame_index for kf in window], prob, ~drop)
         live = {kf.frame_index for kf in window}

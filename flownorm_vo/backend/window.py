@@ -390,6 +390,37 @@ def outlier_points(lin: Linearization, idepth: np.ndarray, min_good: int,
     return bad
 
 
+def newest_pair_states(lin: Linearization, host: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, from a window linearisation (newest keyframe in the last slot):
+    ``(in_newest, stale)``. ``in_newest``: its pair into the newest keyframe is IN (DSO's
+    ``lastResiduals[0]`` IN: only those points go into the tracking reference,
+    ``CoarseTracker::makeCoarseDepthL0``). ``stale``: its pairs into the two newest
+    keyframes are both OUTLIER, the host being older (DSO ``PointHessian::isOOB``: such a
+    point leaves the window). Points hosted by the newest keyframe count as in it."""
+    F = lin.state.shape[1]
+    if F == 0:
+        z = np.zeros(host.shape[0], bool)
+        return z, z.copy()
+    in_newest = (lin.state[:, F - 1] == PAIR_IN) | (host == F - 1)
+    if F < 3:
+        return in_newest, np.zeros(host.shape[0], bool)
+    stale = ((lin.state[:, F - 1] == PAIR_OUTLIER) & (lin.state[:, F - 2] == PAIR_OUTLIER)
+             & (host < F - 2))
+    return in_newest, stale
+
+
+def per_keyframe(kept: list[np.ndarray], drop: np.ndarray, values: np.ndarray
+                 ) -> list[np.ndarray]:
+    """Split a per-point array of a problem into per-keyframe arrays aligned with the
+    keyframes' ``active`` points after :func:`write_back` (``drop`` removed)."""
+    out, start = [], 0
+    for idx in kept:
+        sl = slice(start, start + idx.size)
+        start += idx.size
+        out.append(values[sl][~drop[sl]])
+    return out
+
+
 def write_back(keyframes: list[Any], prob: WindowProblem, kept: list[np.ndarray],
                drop: np.ndarray) -> int:
     """Store the optimised poses, affine and idepths in the keyframes; remove dropped points.
