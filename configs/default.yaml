@@ -8,6 +8,7 @@ system:
   degrade_budget_ms: 0.0
   degrade_recover: 15
   degrade_ba_iterations: 2
+  mapping_nice: 10
 dataset:
   start: 0
   end: null

@@ -301,9 +301,9 @@ class SystemConfig:
     degrade_ba_iterations: int = option(
         2, "window BA iterations per keyframe while ba_iterations is given up", low=1)
     mapping_nice: int = option(
-        0, "realtime mode on Linux: the mapping thread's scheduling priority is lowered by "
+        10, "realtime mode on Linux: the mapping thread's scheduling priority is lowered by "
         "this many nice steps, so a frame that arrives while the BA runs is tracked first "
-        "(0: same priority as tracking; lower latency, but a slower map: docs/realtime.md)",
+        "(lower latency, fewer keyframes; 0: same priority as tracking; docs/realtime.md)",
         low=0, high=19)
 
     def validate(self) -> None:
