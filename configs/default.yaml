@@ -127,6 +127,7 @@ mapping:
   min_points_remaining: 0.05
   max_log_affine_in_window: 0.7
   immature_density: 1500
+  trace_max_pix_search: 0.027
   point_density: 2000
   activation_gn_iterations: 0
   activation_min_idepth_h: 0.0

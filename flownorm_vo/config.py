@@ -156,6 +156,10 @@ class MappingConfig:
         "(max_keyframes + 1 in it) and are marginalised after it; false: before it"
     )
     immature_density: int = option(1500, "immature points selected per new keyframe", low=10)
+    trace_max_pix_search: float = option(
+        0.027, "longest epipolar search of an immature point's trace, as a fraction of "
+        "width + height (DSO setting_maxPixSearch 0.027: 30 px at 640x480); the first "
+        "trace searches this far from the point at infinity", low=0.001, high=0.2)
     point_density: int = option(2000, "active points wanted in the window", low=10)
     activation_gn_iterations: int = option(
         0, "Gauss-Newton steps on a candidate's inverse depth over the window before it is "

@@ -305,3 +305,20 @@ def test_target_as_three_arrays_matches_img3(host: np.ndarray) -> None:
     np.testing.assert_array_equal(a.idepth_max, b.idepth_max)
     with pytest.raises(ValueError):
         im.trace(a, [target[..., 0], target[..., 1]], K, T)
+
+
+def test_first_trace_finds_a_match_only_within_its_search_length(host: np.ndarray) -> None:
+    """The first trace searches max_pix_search·(w + h) px from the point at infinity (DSO's
+    30 px at 640×480): a point whose disparity is longer gets the best match on the
+    searched segment, a wrong one (docs/precision.md finding 8); a longer search finds it."""
+    T = _pose((-0.2, 0.0, 0.0))  # 250 px · 0.2 m / 2 m = 25 px; DSO's length here is 15 px
+    target = _img3(_warp(host, T, FRONTO))
+    right = {}
+    for fraction in (0.027, 0.06):
+        pts = _points(host)
+        true = _true_idepth(pts, FRONTO)
+        im.trace(pts, target, K, T, settings=im.TraceSettings(max_pix_search=fraction))
+        good = pts.status == TraceStatus.GOOD
+        est = im.idepth_estimate(pts)
+        right[fraction] = float(np.mean(np.abs(est[good] - true[good]) / true[good] < 0.05))
+    assert right[0.027] < 0.1 < 0.9 < right[0.06]

@@ -34,6 +34,7 @@ from flownorm_vo.frontend.activation import distance_map, spacing_select
 from flownorm_vo.frontend.brightness import relative_affine
 from flownorm_vo.frontend.immature import (
     ImmaturePoints,
+    TraceSettings,
     activation_candidates,
     idepth_estimate,
     removal_mask,
@@ -86,6 +87,7 @@ class Mapper:
         self.height = height
         self.window: list[Keyframe] = []
         self.selector = PixelSelector(seed=seed)
+        self.trace_settings = TraceSettings(max_pix_search=cfg.trace_max_pix_search)
         self.min_act_dist = 2.0
         self.first_keyframe = -1  # frame index of the map's first keyframe (never by distance)
         self.exposure0: float | None = None  # its exposure (ms): the brightness origin
@@ -193,7 +195,8 @@ class Mapper:
                 continue
             T = T_cam_world @ kf.T_world_cam
             alpha, beta = relative_affine(kf.affine, affine)
-            trace(kf.immature, pyr.img3[0], self.K, T, (math.exp(alpha), beta))
+            trace(kf.immature, pyr.img3[0], self.K, T, (math.exp(alpha), beta),
+                  self.trace_settings)
         self.timings_ms["trace"].append((time.perf_counter() - t0) * 1e3)
 
     def activate(self, newest: Keyframe) -> int:
