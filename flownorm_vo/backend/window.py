@@ -428,19 +428,16 @@ def write_back(keyframes: list[Any], prob: WindowProblem, kept: list[np.ndarray]
     Returns the number of points removed (dropped by the BA or invalid at build time).
     """
     removed = 0
-    start = 0
+    idx_all = np.concatenate(kept) if kept else np.zeros(0, np.int64)
+    sels = per_keyframe(kept, drop, idx_all)
+    idepths = per_keyframe(kept, drop, prob.idepth)
     for f, kf in enumerate(keyframes):
         kf.T_world_cam = np.linalg.inv(prob.T_cw[f])
         kf.affine = prob.aff[f].copy()
-        idx = kept[f]
         n_before = len(kf.active)
         if n_before == 0:
             continue
-        sl = slice(start, start + idx.size)
-        start += idx.size
-        keep = ~drop[sl]
-        sel = idx[keep]
-        a = kf.active
-        kf.active = ActivePoints(a.u[sel].copy(), a.v[sel].copy(), prob.idepth[sl][keep].copy())
+        a, sel = kf.active, sels[f]
+        kf.active = ActivePoints(a.u[sel].copy(), a.v[sel].copy(), idepths[f].copy())
         removed += n_before - sel.size
     return removed
