@@ -150,6 +150,7 @@ mapping:
   ba_marg_min_res: 3
   ba_marg_min_idepth_h: 50.0
   ba_fej: true
+  ba_marg_at_state: false
 evaluation:
   align: sim3
   max_time_diff: 0.01

@@ -236,6 +236,12 @@ class MappingConfig:
         True, "first-estimate Jacobians: live residuals of frames in the prior are "
         "linearised at the prior's linearisation point (keeps the gauge null space)"
     )
+    ba_marg_at_state: bool = option(
+        False, "a leaving keyframe's residuals are evaluated at the current state, their "
+        "Jacobians at the prior's x0 and the gradient moved to x0 (DSO, and the points' "
+        "path); false: evaluated at x0 outright (poses and affine of the prior frames at "
+        "x0, inverse depths current)"
+    )
 
     def on_one_core(self) -> MappingConfig:
         """This config with the BA kept on one core (real-time mode: the mapping thread

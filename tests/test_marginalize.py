@@ -12,6 +12,7 @@ from test_backend import K, make_window
 from flownorm_vo.backend import optimizer_reference as opt_ref
 from flownorm_vo.backend.linearize import NF, PAIR_IN
 from flownorm_vo.backend.marginalize import (
+    MarginalPrior,
     PriorTerm,
     frame_blocks,
     gauge_null_space,
@@ -215,10 +216,11 @@ def _move(kfs: list, seed: int) -> None:
         kf.affine = kf.affine + rng.normal(0, [0.01, 0.5])
 
 
-@pytest.mark.parametrize("fej", [True, False])
-def test_prior_keeps_the_gauge_null_space_with_fej(fej: bool) -> None:
+@pytest.mark.parametrize(("fej", "at_state"), [(True, False), (True, True), (False, False)])
+def test_prior_keeps_the_gauge_null_space_with_fej(fej: bool, at_state: bool) -> None:
     kfs = _window(13)
     ba = _ba(kfs, 0.25)
+    ba.settings = dataclasses.replace(ba.settings, marg_at_state=at_state)
     window = list(kfs)
     ba.marginalize_frame(window, kfs[1])
     window.remove(kfs[1])
@@ -238,6 +240,45 @@ def test_prior_keeps_the_gauge_null_space_with_fej(fej: bool) -> None:
         assert ev[6] < 1e-9 * ev[-1] < ev[7] * 1e-3, ev[:9]
     else:  # re-linearised at the moved state: the prior sees the gauge (inconsistent)
         assert res > 1e-5, res
+
+
+def _prior_gradient_at_truth(at_state: bool) -> float:
+    """Max |gradient| at the true state of the prior after keyframe 2 of a ground-truth
+    window leaves, relative to ‖H_M‖·‖Δ‖; the frames' x0 is off the truth and the old
+    prior's own gradient at the truth is zero (b = −H·Δ), so only the new block can pull."""
+    rng = np.random.default_rng(21)
+    kfs = make_window(rng, 5, 25)  # ground truth: residuals zero up to interpolation
+    ba = _ba(kfs, 0.5)
+    ba.settings = dataclasses.replace(ba.settings, marg_at_state=at_state)
+    for kf in kfs:
+        ba.aff_prior[kf.frame_index] = kf.affine.copy()
+    ids = [kf.frame_index for kf in kfs]
+    T_true = np.stack([np.linalg.inv(kf.T_world_cam) for kf in kfs])
+    aff = np.stack([kf.affine for kf in kfs]).astype(np.float64)
+    T0 = np.stack([se3_exp(np.r_[rng.normal(0, 0.02, 3), rng.normal(0, 0.01, 3)]) @ T
+                   for T in T_true[1:]])
+    H_old = 1e-3 * np.eye(NF * 4)
+    ba.prior = MarginalPrior(ids[1:], T0, aff[1:].copy(), H_old, np.zeros(NF * 4))
+    ba.prior.b = -H_old @ PriorTerm.for_window(ba.prior, ids).delta(T_true, aff)[NF:]
+    assert ba.marginalize_frame(list(kfs), kfs[2])
+    rest = [kf for kf in kfs if kf is not kfs[2]]
+    new = PriorTerm.for_window(ba.prior, [kf.frame_index for kf in rest])
+    T_rest = np.stack([np.linalg.inv(kf.T_world_cam) for kf in rest])
+    aff_rest = np.stack([kf.affine for kf in rest]).astype(np.float64)
+    g = new.gradient(T_rest, aff_rest)
+    return float(np.abs(g).max() / (np.abs(new.H).max()
+                                    * np.abs(new.delta(T_rest, aff_rest)).max()))
+
+
+def test_keyframe_marginalised_at_the_optimum_keeps_it_the_optimum() -> None:
+    """At the true state with stale first estimates: evaluated at the state (DSO), the new
+    prior's gradient there stays at the interpolation noise of the zero residuals (~1e-3),
+    so it does not pull the window off the optimum; evaluated at x0 outright, with the
+    inverse depths that fit the state, it pulls ~40× harder (measured 0.001 / 0.042)."""
+    at_state = _prior_gradient_at_truth(True)
+    at_x0 = _prior_gradient_at_truth(False)
+    assert at_state < 3e-3, at_state
+    assert at_x0 > 10 * at_state, (at_state, at_x0)
 
 
 def test_fej_prior_gradient_and_fixed_hessian() -> None:

@@ -287,7 +287,8 @@ def single_target_poses(T_cw: np.ndarray, host: int, target: int) -> np.ndarray:
 def marginalization_system(prob: WindowProblem, victim: int, huber: float,
                            other_residuals: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(8F, 8F), (8F,): every residual touching slot ``victim`` linearised at the problem's
-    state, with the point inverse depths eliminated (see the module docstring).
+    state (geometric Jacobians at ``prob.T_fej`` where set), with the point inverse depths
+    eliminated (see the module docstring).
 
     Points hosted in ``victim`` enter with all their targets; with ``other_residuals``
     every other point's pattern block in ``victim`` enters with its own idepth copy.
@@ -307,7 +308,8 @@ def marginalization_system(prob: WindowProblem, victim: int, huber: float,
                 continue
             sub = sub_problem(prob, None, pts)
             sub.T_cw = single_target_poses(prob.T_cw, h, victim)
-            sub.T_fej = None  # evaluated at prob's state (its frames are at x0 already)
+            if prob.T_fej is not None:  # Jacobians at the first estimates, same trick
+                sub.T_fej = single_target_poses(lin_poses(prob, prob.T_cw), h, victim)
             Hs, bs = reduced_data_system(sub, huber)
             rows = frame_blocks(np.array([h, victim]))
             H[np.ix_(rows, rows)] += Hs[np.ix_(rows, rows)]
@@ -324,12 +326,16 @@ def marginalize_into_prior(
     marg_weight: float,
     affine_prior: tuple[float, float],
     other_residuals: bool = True,
+    at_state: bool = False,
 ) -> MarginalPrior:
     """The prior after marginalising slot ``victim`` of ``prob`` (frames ``frame_ids``).
 
-    ``prob`` must be at the linearisation point: frames already in ``prior`` at their x0
-    (FEJ), the others at their current state, which becomes the x0 of frames entering the
-    prior.
+    ``at_state=False``: ``prob`` must be at the linearisation point — frames already in
+    ``prior`` at their x0 (FEJ), the others at their current state.
+    ``at_state=True`` (DSO, and :func:`marginalize_points`): ``prob`` is at the current
+    state with ``prob.T_fej`` the x0 poses of the prior frames; the residuals are taken
+    there, the Jacobians at x0, and the gradient is moved to x0 (``b − H·(x ⊟ x0)``).
+    Either way frames entering the prior get their current state as x0.
     The data blocks are weighted by ``marg_weight``; the victim's affine prior
     ``w_A (A−A°)² + w_B (B−B°)²`` is added at weight 1, then the old prior, then the victim
     is eliminated. Frames that end with a zero block stay out of the prior.
@@ -347,6 +353,8 @@ def marginalize_into_prior(
     in_prior = np.zeros(F, bool)
     if prior.n_frames:
         term = PriorTerm.for_window(prior, frame_ids)
+        if at_state:
+            b = b - H @ term.delta(prob.T_cw, prob.aff)
         H += term.H
         b += term.b
         in_prior[term.slots] = True

@@ -405,15 +405,18 @@ class WindowBA:
         ids = [kf.frame_index for kf in frames]
         self.prior = self.prior.keep(ids)
         prob = self._problem_for(frames)
-        prob.T_fej = None  # evaluated at x0 directly (below), no separate Jacobian poses
-        if fej:
+        prob.T_fej = None
+        at_state = fej and s.marg_at_state and self.prior.n_frames > 0
+        if at_state:  # residuals at x, Jacobians at x0, gradient moved to x0
+            prob.T_fej = fej_poses(self.prior, ids)
+        elif fej:  # evaluated at x0 outright
             for k, fid in enumerate(self.prior.frame_ids):
                 slot = ids.index(fid)
                 prob.T_cw[slot] = self.prior.T_cw0[k]
                 prob.aff[slot] = self.prior.aff0[k]
         self.prior = marginalize_into_prior(
             self.prior, prob, ids, ids.index(victim.frame_index), s.huber, s.marg_weight,
-            self.affine_weights(frames), s.marg_other_residuals)
+            self.affine_weights(frames), s.marg_other_residuals, at_state)
         self.last_marg_ms = 1e3 * (time.perf_counter() - t0)
         log.debug("marginalised keyframe %d: prior on %d frames, %.1f ms",
                   victim.frame_index, self.prior.n_frames, self.last_marg_ms)

@@ -67,7 +67,9 @@ class BASettings:
     ``ba_marg_min_res`` (3, DSO minGoodActiveResForMarg: IN residuals an inlier needs),
     ``ba_marg_min_idepth_h`` (50, DSO minIdepthH_marg: its inverse-depth Hessian), and
     ``ba_fej`` (bool, True: the Jacobians of live residuals of frames in the prior are
-    evaluated at the prior's x0, so prior + live residuals keep the gauge null space).
+    evaluated at the prior's x0, so prior + live residuals keep the gauge null space),
+    ``ba_marg_at_state`` (bool: a leaving keyframe's residuals at the current state, their
+    Jacobians at x0, the gradient moved to x0, as the points' path; False: at x0 outright).
     """
 
     enabled: bool = True
@@ -91,6 +93,7 @@ class BASettings:
     marg_min_res: int = 3
     marg_min_idepth_h: float = 50.0
     fej: bool = True
+    marg_at_state: bool = False
 
     def gauge_mode(self, has_prior: bool) -> str:
         """"anchor" or "nullspace" (``gauge`` "auto" resolved: nullspace iff a prior)."""
@@ -112,6 +115,7 @@ class BASettings:
             marginalize=cfg.ba_marginalize, marg_weight=cfg.ba_marg_weight,
             marginalize_points=cfg.ba_marginalize_points, marg_min_res=cfg.ba_marg_min_res,
             marg_min_idepth_h=cfg.ba_marg_min_idepth_h, fej=cfg.ba_fej,
+            marg_at_state=cfg.ba_marg_at_state,
         )
 
 
