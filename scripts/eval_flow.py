@@ -134,6 +134,16 @@ def _model_from_checkpoint(path: Path) -> tuple[FlowNet, dict[str, Any]]:
     return model.eval(), ck
 
 
+def _init_weights_info(init: str | None) -> dict[str, Any] | None:
+    """What a fine-tuned run started from: the file and, from its card, date and iterations
+    (the file itself may be overwritten by this export)."""
+    if not init:
+        return None
+    card_path = Path(init).with_name("card.json")
+    card = json.loads(card_path.read_text()) if card_path.is_file() else {}
+    return {"file": str(init), "date": card.get("date"), "iterations": card.get("iterations")}
+
+
 def export(model: FlowNet, ck: dict[str, Any], res: dict[str, Any], out_dir: Path,
            args: argparse.Namespace, run_config: dict[str, Any] | None) -> Path:
     """Write ``flownet.pt`` (fp16 state dict + layout + σ) and ``card.json`` into out_dir."""
@@ -147,6 +157,10 @@ def export(model: FlowNet, ck: dict[str, Any], res: dict[str, Any], out_dir: Pat
         "trained_on": "CPU (trained on CPU, 1 torch thread, shared 2-core machine)",
         "iterations": int(ck.get("iteration", 0)),
         "epoch": int(ck.get("epoch", 0)),
+        # wall time of this run (a resumed run counts every session); a fine-tuned run
+        # names the weights it started from
+        "wall_time_s": ck.get("wall_s"),
+        "init_weights": _init_weights_info((run_config or {}).get("init_weights")),
         "validation": {"epe_out_px": ck.get("best_val_epe"), "pairs": (run_config or {}).get(
             "val_pairs"), "seeds": "pair_seed(seed, split=1, i), i < val_pairs"},
         "sigma": sigma,

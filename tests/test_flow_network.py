@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -402,12 +405,19 @@ def test_training_samples_crop_carry_a_start_and_one_step_runs(tmp_path) -> None
 
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights")
-def test_weights_without_prior_training_ignore_the_prior() -> None:
-    src = NetworkFlowSource(DEFAULT_WEIGHTS, precision="fp32")
-    assert src.use_prior is False  # the 2026-12-14 card has no trained_with_prior
+def test_weights_without_prior_training_ignore_the_prior(tmp_path: Path) -> None:
+    # a card without trained_with_prior (as the 2026-12-14 weights had): the prior is unused
+    ck = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
+    card = {k: v for k, v in ck["card"].items() if k != "trained_with_prior"}
+    weights = tmp_path / "flownet.pt"
+    torch.save({**ck, "card": card}, weights)
+    (tmp_path / "card.json").write_text(json.dumps(card))
+    assert NetworkFlowSource(DEFAULT_WEIGHTS).use_prior  # the shipped card has it
+    src = NetworkFlowSource(weights, precision="fp32")
+    assert src.use_prior is False
     rng = np.random.default_rng(10)
     a, b = _textured(rng, 480, 640), _textured(rng, 480, 640)
     fa, fb = src.encode(a), src.encode(b)
     np.testing.assert_array_equal(src.decode(fa, fb, _prior()).flow, src.decode(fa, fb).flow)
-    assert NetworkFlowSource(DEFAULT_WEIGHTS, use_prior=True).use_prior
+    assert NetworkFlowSource(weights, use_prior=True).use_prior
     assert NetworkFlowSource(model=src.model, sigma=1.0).use_prior
