@@ -393,8 +393,10 @@ class WindowBA:
 
         Uses the keyframes that have been through a BA (the newest, not yet optimised one
         is left out) at the FEJ linearisation point: frames already in the prior at their
-        x0, the others at their current state. ``fej=False`` linearises every frame at its
-        current state (an ablation / test of FEJ). Returns False when nothing was done
+        x0, the others at their current state (with ``marg_at_state``: every residual at
+        the current state, the Jacobians of prior frames at x0, the gradient moved to x0).
+        ``fej=False`` linearises every frame at its current state (an ablation / test of
+        FEJ). Returns False when nothing was done
         (marginalisation off, or the victim never optimised).
         """
         s = self.settings
