@@ -52,6 +52,16 @@ def load_weights(path: Path, build: Callable[[dict[str, Any]], torch.nn.Module],
         model.load_state_dict({k: v.float() for k, v in ck["model"].items()})
     except Exception as exc:  # corrupt, truncated, wrong layout
         raise bad(path, f"cannot load {what} weights ({type(exc).__name__})") from exc
+    model.eval()
+    return model, weights_card(path, ck)
+
+
+def weights_card(path: Path, ck: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The card of a weights file: the one saved in it (``ck``, loaded when not given)
+    extended by ``card.json`` beside it; an invalid ``card.json`` raises an InputError
+    naming it and the line."""
+    if ck is None:
+        ck = torch.load(path, map_location="cpu", weights_only=True) if path.is_file() else {}
     card: dict[str, Any] = dict(ck.get("card", {}))
     card_path = path.with_name("card.json")
     if card_path.is_file():
@@ -59,5 +69,4 @@ def load_weights(path: Path, build: Callable[[dict[str, Any]], torch.nn.Module],
             card.update(json.loads(card_path.read_text()))
         except json.JSONDecodeError as exc:
             raise InputError(card_path, f"invalid JSON ({exc.msg})", line=exc.lineno) from exc
-    model.eval()
-    return model, card
+    return card

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from flownorm_vo.checkpoints import weights_card
 from flownorm_vo.flow.base import resize_flow
 from flownorm_vo.flow.dis import DisFlowSource
 from flownorm_vo.flow.metrics import endpoint_errors
@@ -139,8 +140,7 @@ def _init_weights_info(init: str | None) -> dict[str, Any] | None:
     (the file itself may be overwritten by this export)."""
     if not init:
         return None
-    card_path = Path(init).with_name("card.json")
-    card = json.loads(card_path.read_text()) if card_path.is_file() else {}
+    card = weights_card(Path(init))
     return {"file": str(init), "date": card.get("date"), "iterations": card.get("iterations")}
 
 
