@@ -322,3 +322,53 @@ def test_first_trace_finds_a_match_only_within_its_search_length(host: np.ndarra
         est = im.idepth_estimate(pts)
         right[fraction] = float(np.mean(np.abs(est[good] - true[good]) / true[good] < 0.05))
     assert right[0.027] < 0.1 < 0.9 < right[0.06]
+
+
+def test_first_search_length_acts_on_the_unbounded_trace_only(host: np.ndarray) -> None:
+    """``first_max_pix_search`` lengthens the search from the point at infinity (the first
+    trace, interval unbounded) and leaves a bounded interval's search at ``max_pix_search``;
+    the numpy twin agrees in both cases (docs/precision.md, probe 11)."""
+    T = _pose((-0.2, 0.0, 0.0))  # 25 px disparity; 0.027 searches 15 px here, 0.06 33 px
+    target = _img3(_warp(host, T, FRONTO))
+
+    def right_share(settings: im.TraceSettings, bounded: bool) -> float:
+        pts = _points(host)
+        true = _true_idepth(pts, FRONTO)
+        if bounded:  # an interval [0, 4 × truth] projects to ~100 px: the search is clamped
+            pts.idepth_min[:] = 0.0
+            pts.idepth_max[:] = 4.0 * true
+        twin = pts.copy()
+        im.trace(pts, target, K, T, settings=settings)
+        ref.trace(twin, target, K, T, settings=settings)
+        np.testing.assert_array_equal(pts.status, twin.status)
+        np.testing.assert_allclose(pts.idepth_max, twin.idepth_max, rtol=1e-5, atol=1e-5)
+        good = pts.status == TraceStatus.GOOD
+        est = im.idepth_estimate(pts)
+        return float(np.mean(np.abs(est[good] - true[good]) / true[good] < 0.05))
+
+    first_only = im.TraceSettings(max_pix_search=0.027, first_max_pix_search=0.06)
+    assert right_share(first_only, bounded=False) > 0.9
+    assert right_share(first_only, bounded=True) < 0.1
+    assert right_share(im.TraceSettings(max_pix_search=0.06), bounded=True) > 0.9
+
+
+def test_first_idepth_cap_shortens_the_first_search(host: np.ndarray) -> None:
+    """A first trace with an inverse-depth cap searches from the point at infinity only to
+    the cap's projection: a cap below the truth (plane at 2 m: 0.5) misses the match, one
+    above it finds it; kernel and twin agree."""
+    T = _pose((-0.2, 0.0, 0.0))  # 25 px disparity; the first search is 33 px long
+    target = _img3(_warp(host, T, FRONTO))
+    settings = im.TraceSettings(first_max_pix_search=0.06)
+    right = {}
+    for cap in (0.25, 1.0):
+        pts = _points(host)
+        true = _true_idepth(pts, FRONTO)
+        twin = pts.copy()
+        im.trace(pts, target, K, T, settings=settings, first_idepth_cap=cap)
+        ref.trace(twin, target, K, T, settings=settings, first_idepth_cap=cap)
+        np.testing.assert_array_equal(pts.status, twin.status)
+        np.testing.assert_allclose(pts.idepth_min, twin.idepth_min, rtol=1e-5, atol=1e-5)
+        good = pts.status == TraceStatus.GOOD
+        est = im.idepth_estimate(pts)
+        right[cap] = float(np.mean(np.abs(est[good] - true[good]) / true[good] < 0.05))
+    assert right[0.25] < 0.1 < 0.9 < right[1.0]

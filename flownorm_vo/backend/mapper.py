@@ -87,7 +87,10 @@ class Mapper:
         self.height = height
         self.window: list[Keyframe] = []
         self.selector = PixelSelector(seed=seed)
-        self.trace_settings = TraceSettings(max_pix_search=cfg.trace_max_pix_search)
+        self.trace_settings = TraceSettings(
+            max_pix_search=cfg.trace_max_pix_search,
+            first_max_pix_search=cfg.trace_first_max_pix_search or None,
+        )
         self.min_act_dist = 2.0
         self.first_keyframe = -1  # frame index of the map's first keyframe (never by distance)
         self.exposure0: float | None = None  # its exposure (ms): the brightness origin
@@ -190,14 +193,27 @@ class Mapper:
             return
         t0 = time.perf_counter()
         T_cam_world = np.linalg.inv(T_world_cam)
+        cap = self.first_idepth_cap()
         for kf in self.window:
             if len(kf.immature) == 0:
                 continue
             T = T_cam_world @ kf.T_world_cam
             alpha, beta = relative_affine(kf.affine, affine)
             trace(kf.immature, pyr.img3[0], self.K, T, (math.exp(alpha), beta),
-                  self.trace_settings)
+                  self.trace_settings, cap)
         self.timings_ms["trace"].append((time.perf_counter() - t0) * 1e3)
+
+    def first_idepth_cap(self) -> float:
+        """Largest inverse depth a first trace searches for: ``trace_first_idepth_cap`` × the
+        95th percentile of the window's active inverse depths (inf: off, or < 50 points)."""
+        factor = self.cfg.trace_first_idepth_cap
+        if factor <= 0.0:
+            return math.inf
+        idepth = np.concatenate([kf.active.idepth for kf in self.window] + [np.zeros(0)])
+        idepth = idepth[np.isfinite(idepth) & (idepth > 0)]
+        if idepth.size < 50:
+            return math.inf
+        return factor * float(np.quantile(idepth, 0.95))
 
     def activate(self, newest: Keyframe) -> int:
         """Activate converged immature points, keeping DSO-like spacing in the newest KF."""

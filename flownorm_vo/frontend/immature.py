@@ -28,6 +28,7 @@ Convention:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from enum import IntEnum
@@ -64,6 +65,8 @@ class TraceSettings:
     """DSO's immature-point tracing settings (``setting_trace_*``, reference.md §3.1)."""
 
     max_pix_search: float = 0.027  # search length ≤ max_pix_search·(w + h) pixels
+    # the first trace's (unbounded interval) length; None: max_pix_search, as in DSO
+    first_max_pix_search: float | None = None
     step_size: float = 1.0  # discrete search step along the line (px)
     gn_iterations: int = 3  # Gauss-Newton refinements of the best step
     gn_threshold: float = 0.1  # stop GN when the step is below this (px)
@@ -251,6 +254,8 @@ def trace_kernel(
     aff_b: float,
     pattern: np.ndarray,
     max_search: float,
+    first_search: float,
+    first_idepth_cap: float,
     step_size: float,
     slack_interval: float,
     min_improvement: float,
@@ -264,7 +269,10 @@ def trace_kernel(
     """Trace all points of one host in one target (in place); returns (6,) int64 status counts.
 
     Arrays as in :class:`ImmaturePoints`; img3: (H, W, 3) float32 target ``[I, dx, dy]``;
-    KRKi (3,3), Kt (3,) float64 from :func:`epipolar_transfer`; max_search in pixels.
+    KRKi (3,3), Kt (3,) float64 from :func:`epipolar_transfer`; max_search: the longest search
+    of a bounded interval, first_search of an unbounded one (the first trace), in pixels;
+    first_idepth_cap (inf: none) shortens a first search to the segment from the point at
+    infinity to the projection at that inverse depth (at least slack_interval).
     """
     n = u.shape[0]
     h = img3.shape[0]
@@ -321,7 +329,14 @@ def trace_kernel(
                 counts[_SKIPPED] += 1
                 continue
         else:
-            dist = max_search
+            dist = first_search
+            if np.isfinite(first_idepth_cap):
+                zc = prz + Kt[2] * first_idepth_cap
+                if zc > 0.0:
+                    dcap = np.sqrt((_div(prx + Kt[0] * first_idepth_cap, zc) - umin) ** 2
+                                   + (_div(pry + Kt[1] * first_idepth_cap, zc) - vmin) ** 2)
+                    if dcap < dist:
+                        dist = max(dcap, slack_interval)
             z01 = prz + Kt[2] * 0.01
             ex = _div(prx + Kt[0] * 0.01, z01) - umin
             ey = _div(pry + Kt[1] * 0.01, z01) - vmin
@@ -371,10 +386,11 @@ def trace_kernel(
         # discrete search along the line in steps of step_size
         dxn = _div(ddx, dist)
         dyn = _div(ddy, dist)
-        if dist > max_search:
-            umax = umin + max_search * dxn
-            vmax = vmin + max_search * dyn
-            dist = max_search
+        limit = max_search if bounded else first_search
+        if dist > limit:
+            umax = umin + limit * dxn
+            vmax = vmin + limit * dyn
+            dist = limit
         n_steps = int(1.9999 + dist / step_size)
         if n_steps > MAX_SEARCH_STEPS:
             n_steps = MAX_SEARCH_STEPS
@@ -515,13 +531,15 @@ def trace(
     T_target_host: np.ndarray,
     affine: tuple[float, float] = (1.0, 0.0),
     settings: TraceSettings | None = None,
+    first_idepth_cap: float = math.inf,
 ) -> None:
     """Trace every point of one host keyframe in one target frame, updating ``points`` in place.
 
     target: level-0 target as an (H, W, 3) float32 ``[I, dx, dy]`` array (``Pyramid.img3[0]``)
     or three (H, W) float32 arrays ``[I, dx, dy]``; K: (3,3) level-0 intrinsics shared by host
     and target; T_target_host: (4,4) host→target pose; affine: relative ``(a, b)`` with
-    ``I_target ≈ a·I_host + b``. Status counts: :func:`status_counts`.
+    ``I_target ≈ a·I_host + b``; first_idepth_cap: the largest inverse depth a first trace
+    searches for (inf: the whole first search length). Status counts: :func:`status_counts`.
 
     Convention: ``T_target_host = inv(T_world_target) @ T_world_host``.
     """
@@ -534,10 +552,17 @@ def trace(
         p.u, p.v, p.idepth_min, p.idepth_max, p.host_color, p.weights, p.grad_h, p.quality,
         p.status, p.last_pixel_interval, p.last_u, p.last_v, p.energy_th,
         img3, KRKi, Kt, float(affine[0]), float(affine[1]), PATTERN,
-        s.max_pix_search * (w + h), s.step_size, s.slack_interval, s.min_improvement_factor,
+        s.max_pix_search * (w + h), first_search_px(s, w, h), float(first_idepth_cap),
+        s.step_size, s.slack_interval, s.min_improvement_factor,
         int(s.gn_iterations), s.gn_threshold, s.extra_slack_on_th, s.huber_th,
         int(s.min_trace_test_radius), s.border_margin,
     )
+
+
+def first_search_px(s: TraceSettings, w: int, h: int) -> float:
+    """Search length (px) of a first trace, whose interval is unbounded."""
+    fraction = s.max_pix_search if s.first_max_pix_search is None else s.first_max_pix_search
+    return fraction * (w + h)
 
 
 def status_counts(points: ImmaturePoints) -> dict[str, int]:

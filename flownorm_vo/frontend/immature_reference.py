@@ -50,7 +50,8 @@ def _div(a: float, b: float) -> float:
 
 def _trace_point(
     p: ImmaturePoints, i: int, img3: np.ndarray, KRKi: np.ndarray, Kt: np.ndarray,
-    aff: tuple[float, float], s: TraceSettings, max_search: float, rot: np.ndarray,
+    aff: tuple[float, float], s: TraceSettings, max_search: float, first_search: float,
+    rot: np.ndarray, first_idepth_cap: float = math.inf,
 ) -> None:
     """Trace point i (DSO ``traceOn``), writing its fields of ``p``."""
     h, w = img3.shape[:2]
@@ -91,7 +92,11 @@ def _trace_point(
         if dist < s.slack_interval:
             return finish(TraceStatus.SKIPPED, dist, 0.5 * (umin + umax), 0.5 * (vmin + vmax))
     else:
-        dist = max_search
+        dist = first_search
+        if math.isfinite(first_idepth_cap):
+            uc, vc, zc = project(first_idepth_cap)
+            if zc > 0.0:
+                dist = min(dist, max(math.hypot(uc - umin, vc - vmin), s.slack_interval))
         u01, v01, _ = project(0.01)
         ex, ey = u01 - umin, v01 - vmin
         norm = math.sqrt(ex * ex + ey * ey)
@@ -115,7 +120,7 @@ def _trace_point(
     if err_px > 10.0:
         err_px = 10.0
     dxn, dyn = _div(ddx, dist), _div(ddy, dist)
-    dist = min(dist, max_search)
+    dist = min(dist, max_search if bounded else first_search)
     n_steps = min(int(1.9999 + dist / s.step_size), MAX_SEARCH_STEPS)
     shift = umin * 1000.0 - math.floor(umin * 1000.0)
     if not (math.isfinite(dxn) and math.isfinite(dyn)):
@@ -207,6 +212,7 @@ def trace(
     T_target_host: np.ndarray,
     affine: tuple[float, float] = (1.0, 0.0),
     settings: TraceSettings | None = None,
+    first_idepth_cap: float = math.inf,
 ) -> None:
     """Twin of :func:`flownorm_vo.frontend.immature.trace` (same arguments, in place)."""
     s = settings or TraceSettings()
@@ -219,5 +225,9 @@ def trace(
             for px, py in PATTERN.tolist()
         ]
     )
+    first = s.max_pix_search if s.first_max_pix_search is None else s.first_max_pix_search
     for i in range(len(points)):
-        _trace_point(points, i, img3, KRKi, Kt, affine, s, s.max_pix_search * (w + h), rot)
+        _trace_point(
+            points, i, img3, KRKi, Kt, affine, s, s.max_pix_search * (w + h),
+            first * (w + h), rot, first_idepth_cap,
+        )
