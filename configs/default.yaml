@@ -129,7 +129,6 @@ mapping:
   immature_density: 1500
   trace_max_pix_search: 0.027
   trace_first_max_pix_search: 0.0
-  trace_first_idepth_cap: 0.0
   point_density: 2000
   activation_gn_iterations: 0
   activation_min_idepth_h: 0.0

@@ -164,11 +164,6 @@ class MappingConfig:
         0.0, "longest search of a first trace (unbounded interval: from the point at "
         "infinity), same fraction; 0: trace_max_pix_search, as in DSO (docs/precision.md, "
         "probe 11)", low=0.0, high=0.2)
-    trace_first_idepth_cap: float = option(
-        0.0, "a first trace searches only up to this multiple of the 95th-percentile "
-        "inverse depth of the window's active points (a point nearer than the map's nearest "
-        "is rare, a wrong match on the longer segment is not); 0: the whole length, as in "
-        "DSO (docs/precision.md, probe 11)", low=0.0)
     point_density: int = option(2000, "active points wanted in the window", low=10)
     activation_gn_iterations: int = option(
         0, "Gauss-Newton steps on a candidate's inverse depth over the window before it is "

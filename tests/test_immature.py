@@ -350,25 +350,3 @@ def test_first_search_length_acts_on_the_unbounded_trace_only(host: np.ndarray) 
     assert right_share(first_only, bounded=False) > 0.9
     assert right_share(first_only, bounded=True) < 0.1
     assert right_share(im.TraceSettings(max_pix_search=0.06), bounded=True) > 0.9
-
-
-def test_first_idepth_cap_shortens_the_first_search(host: np.ndarray) -> None:
-    """A first trace with an inverse-depth cap searches from the point at infinity only to
-    the cap's projection: a cap below the truth (plane at 2 m: 0.5) misses the match, one
-    above it finds it; kernel and twin agree."""
-    T = _pose((-0.2, 0.0, 0.0))  # 25 px disparity; the first search is 33 px long
-    target = _img3(_warp(host, T, FRONTO))
-    settings = im.TraceSettings(first_max_pix_search=0.06)
-    right = {}
-    for cap in (0.25, 1.0):
-        pts = _points(host)
-        true = _true_idepth(pts, FRONTO)
-        twin = pts.copy()
-        im.trace(pts, target, K, T, settings=settings, first_idepth_cap=cap)
-        ref.trace(twin, target, K, T, settings=settings, first_idepth_cap=cap)
-        np.testing.assert_array_equal(pts.status, twin.status)
-        np.testing.assert_allclose(pts.idepth_min, twin.idepth_min, rtol=1e-5, atol=1e-5)
-        good = pts.status == TraceStatus.GOOD
-        est = im.idepth_estimate(pts)
-        right[cap] = float(np.mean(np.abs(est[good] - true[good]) / true[good] < 0.05))
-    assert right[0.25] < 0.1 < 0.9 < right[1.0]

@@ -121,15 +121,3 @@ def test_activation_refines_candidates_and_holds_back_weak_ones() -> None:
         kf.pyramid = host.pyramid
     ok, _d, retry = m._refine_candidates({host.frame_index: (np.arange(u.size), start)})[0]
     assert not ok.any() and retry.mean() > 0.8
-
-
-def test_first_idepth_cap_follows_the_window_inverse_depths() -> None:
-    # two keyframes with inverse depths 0.1..1.0 (q95 of all 200 = 0.955): factor × that
-    win = [_kf(0, 0.0, 100, 0), _kf(10, 0.1, 100, 0)]
-    for kf in win:
-        kf.active.idepth = np.linspace(0.1, 1.0, 100)
-    assert _mapper(win).first_idepth_cap() == np.inf  # off by default: DSO's search
-    cap = _mapper(win, trace_first_idepth_cap=2.0).first_idepth_cap()
-    assert abs(cap - 2.0 * np.quantile(np.linspace(0.1, 1.0, 100), 0.95)) < 1e-12
-    few = [_kf(0, 0.0, 20, 0)]  # too few points to say where the map is: no cap
-    assert _mapper(few, trace_first_idepth_cap=2.0).first_idepth_cap() == np.inf

@@ -193,27 +193,14 @@ class Mapper:
             return
         t0 = time.perf_counter()
         T_cam_world = np.linalg.inv(T_world_cam)
-        cap = self.first_idepth_cap()
         for kf in self.window:
             if len(kf.immature) == 0:
                 continue
             T = T_cam_world @ kf.T_world_cam
             alpha, beta = relative_affine(kf.affine, affine)
             trace(kf.immature, pyr.img3[0], self.K, T, (math.exp(alpha), beta),
-                  self.trace_settings, cap)
+                  self.trace_settings)
         self.timings_ms["trace"].append((time.perf_counter() - t0) * 1e3)
-
-    def first_idepth_cap(self) -> float:
-        """Largest inverse depth a first trace searches for: ``trace_first_idepth_cap`` × the
-        95th percentile of the window's active inverse depths (inf: off, or < 50 points)."""
-        factor = self.cfg.trace_first_idepth_cap
-        if factor <= 0.0:
-            return math.inf
-        idepth = np.concatenate([kf.active.idepth for kf in self.window] + [np.zeros(0)])
-        idepth = idepth[np.isfinite(idepth) & (idepth > 0)]
-        if idepth.size < 50:
-            return math.inf
-        return factor * float(np.quantile(idepth, 0.95))
 
     def activate(self, newest: Keyframe) -> int:
         """Activate converged immature points, keeping DSO-like spacing in the newest KF."""

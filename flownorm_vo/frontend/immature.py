@@ -28,7 +28,6 @@ Convention:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from enum import IntEnum
@@ -255,7 +254,6 @@ def trace_kernel(
     pattern: np.ndarray,
     max_search: float,
     first_search: float,
-    first_idepth_cap: float,
     step_size: float,
     slack_interval: float,
     min_improvement: float,
@@ -270,9 +268,7 @@ def trace_kernel(
 
     Arrays as in :class:`ImmaturePoints`; img3: (H, W, 3) float32 target ``[I, dx, dy]``;
     KRKi (3,3), Kt (3,) float64 from :func:`epipolar_transfer`; max_search: the longest search
-    of a bounded interval, first_search of an unbounded one (the first trace), in pixels;
-    first_idepth_cap (inf: none) shortens a first search to the segment from the point at
-    infinity to the projection at that inverse depth (at least slack_interval).
+    of a bounded interval, first_search of an unbounded one (the first trace), in pixels.
     """
     n = u.shape[0]
     h = img3.shape[0]
@@ -330,13 +326,6 @@ def trace_kernel(
                 continue
         else:
             dist = first_search
-            if np.isfinite(first_idepth_cap):
-                zc = prz + Kt[2] * first_idepth_cap
-                if zc > 0.0:
-                    dcap = np.sqrt((_div(prx + Kt[0] * first_idepth_cap, zc) - umin) ** 2
-                                   + (_div(pry + Kt[1] * first_idepth_cap, zc) - vmin) ** 2)
-                    if dcap < dist:
-                        dist = max(dcap, slack_interval)
             z01 = prz + Kt[2] * 0.01
             ex = _div(prx + Kt[0] * 0.01, z01) - umin
             ey = _div(pry + Kt[1] * 0.01, z01) - vmin
@@ -531,15 +520,13 @@ def trace(
     T_target_host: np.ndarray,
     affine: tuple[float, float] = (1.0, 0.0),
     settings: TraceSettings | None = None,
-    first_idepth_cap: float = math.inf,
 ) -> None:
     """Trace every point of one host keyframe in one target frame, updating ``points`` in place.
 
     target: level-0 target as an (H, W, 3) float32 ``[I, dx, dy]`` array (``Pyramid.img3[0]``)
     or three (H, W) float32 arrays ``[I, dx, dy]``; K: (3,3) level-0 intrinsics shared by host
     and target; T_target_host: (4,4) host→target pose; affine: relative ``(a, b)`` with
-    ``I_target ≈ a·I_host + b``; first_idepth_cap: the largest inverse depth a first trace
-    searches for (inf: the whole first search length). Status counts: :func:`status_counts`.
+    ``I_target ≈ a·I_host + b``. Status counts: :func:`status_counts`.
 
     Convention: ``T_target_host = inv(T_world_target) @ T_world_host``.
     """
@@ -552,8 +539,8 @@ def trace(
         p.u, p.v, p.idepth_min, p.idepth_max, p.host_color, p.weights, p.grad_h, p.quality,
         p.status, p.last_pixel_interval, p.last_u, p.last_v, p.energy_th,
         img3, KRKi, Kt, float(affine[0]), float(affine[1]), PATTERN,
-        s.max_pix_search * (w + h), first_search_px(s, w, h), float(first_idepth_cap),
-        s.step_size, s.slack_interval, s.min_improvement_factor,
+        s.max_pix_search * (w + h), first_search_px(s, w, h), s.step_size, s.slack_interval,
+        s.min_improvement_factor,
         int(s.gn_iterations), s.gn_threshold, s.extra_slack_on_th, s.huber_th,
         int(s.min_trace_test_radius), s.border_margin,
     )

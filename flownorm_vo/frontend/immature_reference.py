@@ -51,7 +51,7 @@ def _div(a: float, b: float) -> float:
 def _trace_point(
     p: ImmaturePoints, i: int, img3: np.ndarray, KRKi: np.ndarray, Kt: np.ndarray,
     aff: tuple[float, float], s: TraceSettings, max_search: float, first_search: float,
-    rot: np.ndarray, first_idepth_cap: float = math.inf,
+    rot: np.ndarray,
 ) -> None:
     """Trace point i (DSO ``traceOn``), writing its fields of ``p``."""
     h, w = img3.shape[:2]
@@ -93,10 +93,6 @@ def _trace_point(
             return finish(TraceStatus.SKIPPED, dist, 0.5 * (umin + umax), 0.5 * (vmin + vmax))
     else:
         dist = first_search
-        if math.isfinite(first_idepth_cap):
-            uc, vc, zc = project(first_idepth_cap)
-            if zc > 0.0:
-                dist = min(dist, max(math.hypot(uc - umin, vc - vmin), s.slack_interval))
         u01, v01, _ = project(0.01)
         ex, ey = u01 - umin, v01 - vmin
         norm = math.sqrt(ex * ex + ey * ey)
@@ -212,7 +208,6 @@ def trace(
     T_target_host: np.ndarray,
     affine: tuple[float, float] = (1.0, 0.0),
     settings: TraceSettings | None = None,
-    first_idepth_cap: float = math.inf,
 ) -> None:
     """Twin of :func:`flownorm_vo.frontend.immature.trace` (same arguments, in place)."""
     s = settings or TraceSettings()
@@ -229,5 +224,5 @@ def trace(
     for i in range(len(points)):
         _trace_point(
             points, i, img3, KRKi, Kt, affine, s, s.max_pix_search * (w + h),
-            first * (w + h), rot, first_idepth_cap,
+            first * (w + h), rot,
         )
