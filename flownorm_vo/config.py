@@ -159,7 +159,8 @@ class MappingConfig:
     trace_max_pix_search: float = option(
         0.027, "longest epipolar search of an immature point's trace, as a fraction of "
         "width + height (DSO setting_maxPixSearch 0.027: 30 px at 640x480); the first "
-        "trace searches this far from the point at infinity", low=0.001, high=0.2)
+        "trace searches this far from the point at infinity unless "
+        "trace_first_max_pix_search is set", low=0.001, high=0.2)
     trace_first_max_pix_search: float = option(
         0.0, "longest search of a first trace (unbounded interval: from the point at "
         "infinity), same fraction; 0: trace_max_pix_search, as in DSO (docs/precision.md, "

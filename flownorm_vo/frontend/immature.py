@@ -375,11 +375,10 @@ def trace_kernel(
         # discrete search along the line in steps of step_size
         dxn = _div(ddx, dist)
         dyn = _div(ddy, dist)
-        limit = max_search if bounded else first_search
-        if dist > limit:
-            umax = umin + limit * dxn
-            vmax = vmin + limit * dyn
-            dist = limit
+        if bounded and dist > max_search:  # an unbounded search is first_search long
+            umax = umin + max_search * dxn
+            vmax = vmin + max_search * dyn
+            dist = max_search
         n_steps = int(1.9999 + dist / step_size)
         if n_steps > MAX_SEARCH_STEPS:
             n_steps = MAX_SEARCH_STEPS

@@ -116,7 +116,8 @@ def _trace_point(
     if err_px > 10.0:
         err_px = 10.0
     dxn, dyn = _div(ddx, dist), _div(ddy, dist)
-    dist = min(dist, max_search if bounded else first_search)
+    if bounded:
+        dist = min(dist, max_search)
     n_steps = min(int(1.9999 + dist / s.step_size), MAX_SEARCH_STEPS)
     shift = umin * 1000.0 - math.floor(umin * 1000.0)
     if not (math.isfinite(dxn) and math.isfinite(dyn)):
