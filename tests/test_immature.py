@@ -307,6 +307,13 @@ def test_target_as_three_arrays_matches_img3(host: np.ndarray) -> None:
         im.trace(a, [target[..., 0], target[..., 1]], K, T)
 
 
+def _right_share(pts: ImmaturePoints, true: np.ndarray) -> float:
+    """Share of the GOOD points whose inverse-depth estimate is within 5 % of the truth."""
+    good = pts.status == TraceStatus.GOOD
+    est = im.idepth_estimate(pts)
+    return float(np.mean(np.abs(est[good] - true[good]) / true[good] < 0.05))
+
+
 def test_first_trace_finds_a_match_only_within_its_search_length(host: np.ndarray) -> None:
     """The first trace searches max_pix_search·(w + h) px from the point at infinity (DSO's
     30 px at 640×480): a point whose disparity is longer gets the best match on the
@@ -318,9 +325,7 @@ def test_first_trace_finds_a_match_only_within_its_search_length(host: np.ndarra
         pts = _points(host)
         true = _true_idepth(pts, FRONTO)
         im.trace(pts, target, K, T, settings=im.TraceSettings(max_pix_search=fraction))
-        good = pts.status == TraceStatus.GOOD
-        est = im.idepth_estimate(pts)
-        right[fraction] = float(np.mean(np.abs(est[good] - true[good]) / true[good] < 0.05))
+        right[fraction] = _right_share(pts, true)
     assert right[0.027] < 0.1 < 0.9 < right[0.06]
 
 
@@ -342,9 +347,7 @@ def test_first_search_length_acts_on_the_unbounded_trace_only(host: np.ndarray) 
         ref.trace(twin, target, K, T, settings=settings)
         np.testing.assert_array_equal(pts.status, twin.status)
         np.testing.assert_allclose(pts.idepth_max, twin.idepth_max, rtol=1e-5, atol=1e-5)
-        good = pts.status == TraceStatus.GOOD
-        est = im.idepth_estimate(pts)
-        return float(np.mean(np.abs(est[good] - true[good]) / true[good] < 0.05))
+        return _right_share(pts, true)
 
     first_only = im.TraceSettings(max_pix_search=0.027, first_max_pix_search=0.06)
     assert right_share(first_only, bounded=False) > 0.9

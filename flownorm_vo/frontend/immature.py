@@ -76,6 +76,11 @@ class TraceSettings:
     huber_th: float = 9.0  # setting_huberTH (intensity units)
     border_margin: float = 4.0  # projections must satisfy margin < u < w − margin − 1
 
+    def first_search_px(self, w: int, h: int) -> float:
+        """Search length (px) of a first trace, whose interval is unbounded."""
+        first = self.first_max_pix_search
+        return (self.max_pix_search if first is None else first) * (w + h)
+
 
 @dataclass
 class ImmaturePoints:
@@ -538,17 +543,11 @@ def trace(
         p.u, p.v, p.idepth_min, p.idepth_max, p.host_color, p.weights, p.grad_h, p.quality,
         p.status, p.last_pixel_interval, p.last_u, p.last_v, p.energy_th,
         img3, KRKi, Kt, float(affine[0]), float(affine[1]), PATTERN,
-        s.max_pix_search * (w + h), first_search_px(s, w, h), s.step_size, s.slack_interval,
+        s.max_pix_search * (w + h), s.first_search_px(w, h), s.step_size, s.slack_interval,
         s.min_improvement_factor,
         int(s.gn_iterations), s.gn_threshold, s.extra_slack_on_th, s.huber_th,
         int(s.min_trace_test_radius), s.border_margin,
     )
-
-
-def first_search_px(s: TraceSettings, w: int, h: int) -> float:
-    """Search length (px) of a first trace, whose interval is unbounded."""
-    fraction = s.max_pix_search if s.first_max_pix_search is None else s.first_max_pix_search
-    return fraction * (w + h)
 
 
 def status_counts(points: ImmaturePoints) -> dict[str, int]:
